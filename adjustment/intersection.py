@@ -324,3 +324,64 @@ def _pose_covariance(S, n):
         raise InvalidInput("pose_covariance", "bad_value",
                            f"must be positive semi-definite; smallest eigenvalue {smallest:.3g}")
     return S
+
+
+def intersect_two_views(K1, T1_world_from_cam, uv1, K2, T2_world_from_cam, uv2, sigma_px=1.0, iterations=3):
+    """Vectorised least-squares intersection of n points each seen once by two fixed cameras.
+
+    The landmark builder's workhorse (thousands of stereo matches per pair): the same
+    collinearity model as :func:`intersect`, solved for all points at once from the
+    midpoint start with ``iterations`` Gauss-Newton steps, image noise only.
+
+    Parameters: K1, K2 (3, 3) pixels; T*_world_from_cam (4, 4); uv1, uv2 (n, 2) undistorted
+    pixels; sigma_px isotropic image noise, pixels.
+
+    Returns (X (n, 3) metres in the world frame, covariance (n, 3, 3) sigma^2 (A'A)^-1 in m^2,
+    residuals_px (n, 2, 2) observed minus projected per camera, angle_deg (n,) intersection
+    angle, depth_m (n, 2) z in each camera). Points behind a camera keep their numbers; the
+    caller drops them by ``depth_m``.
+    """
+    K = np.stack([_intrinsics_of(K1), _intrinsics_of(K2)])
+    T = np.stack([np.asarray(T1_world_from_cam, float), np.asarray(T2_world_from_cam, float)])
+    uv = np.stack([np.asarray(uv1, float).reshape(-1, 2), np.asarray(uv2, float).reshape(-1, 2)], axis=1)
+    n = uv.shape[0]
+    R, c = T[:, :3, :3], T[:, :3, 3]
+    rays = np.einsum("kij,kjl,nkl->nki", R, np.linalg.inv(K), np.concatenate([uv, np.ones((n, 2, 1))], axis=2))
+    d1, d2, w = rays[:, 0], rays[:, 1], c[0] - c[1]
+    a, b, e = (d1 * d1).sum(1), (d1 * d2).sum(1), (d2 * d2).sum(1)
+    p, q = (d1 * w).sum(1), (d2 * w).sum(1)
+    den = a * e - b * b
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s, t = (b * q - e * p) / den, (a * q - b * p) / den
+    X = 0.5 * (c[0] + s[:, None] * d1 + c[1] + t[:, None] * d2)
+    X = np.where(np.isfinite(X), X, c[0] + d1)
+    for _ in range(int(iterations) + 1):
+        A, r, z = _two_view_design(K, R, c, X, uv)
+        N = np.einsum("nji,njk->nik", A, A)
+        with np.errstate(invalid="ignore"):
+            step = np.linalg.solve(N + 1e-300 * np.eye(3), np.einsum("nji,nj->ni", A, r)[..., None])[..., 0]
+        if _ == int(iterations):
+            break
+        X = X + np.where(np.isfinite(step), step, 0.0)
+    sigma = float(sigma_px)
+    cov = sigma ** 2 * np.linalg.pinv(N)
+    va, vb = X - c[0], X - c[1]
+    cos = np.clip((va * vb).sum(1) / (np.linalg.norm(va, axis=1) * np.linalg.norm(vb, axis=1)), -1.0, 1.0)
+    return X, cov, r.reshape(n, 2, 2), np.degrees(np.arccos(cos)), z
+
+
+def _intrinsics_of(K):
+    return np.asarray(K, float).reshape(3, 3)
+
+
+def _two_view_design(K, R, c, X, uv):
+    """A (n, 4, 3) d uv / d X for both cameras, residuals (n, 4), depths (n, 2)."""
+    p = np.einsum("kij,klj,nkl->nki", K, R, X[:, None, :] - c[None])
+    z = p[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        proj = p[..., :2] / z[..., None]
+    D = np.zeros(z.shape + (2, 3))
+    D[..., 0, 0] = D[..., 1, 1] = 1.0 / z
+    D[..., :, 2] = -proj / z[..., None]
+    A = np.einsum("nkij,kjl,kml->nkim", D, K, R)
+    return A.reshape(-1, 4, 3), (uv - proj).reshape(-1, 4), z

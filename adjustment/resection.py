@@ -353,3 +353,51 @@ def _sigma(sigma_px, n):
     if np.any(s <= 0):
         raise InvalidInput("sigma_px", "bad_value", f"must be > 0 pixels, got {s.min():g}")
     return s
+
+
+def pose_covariance_from_points(K, T_world_from_cam, X_world, Sigma_X=None, sigma_px=1.0, estimate_focal=False,
+                                factor=None):
+    """(6, 6) covariance (c_e, c_n, c_u, theta_e, theta_n, theta_u) that a resected pose inherits
+    from errors of its control points, to first order.
+
+    At the least-squares solution A'W v = 0; perturbing the points by dX changes the projections
+    by B dX (B = d uv / d X, block diagonal 2 x 3) and the estimate by
+    dp = -(A'WA)^-1 A'W B dX, so the added covariance is G Sigma_X G' with G = (A'WA)^-1 A'W B.
+
+    Sigma_X : (n, 3, 3) independent point covariances or (3n, 3n) jointly, m^2.
+    factor : instead of Sigma_X, F (3n, m) with Sigma_X = F F' (a correlated error shared by
+        many points, e.g. one stored pose's: F = L S with dX_j = L_j dpose, S S' = Sigma_pose).
+    sigma_px : the weights' image noise, pixels (scalar or (n,)); only ratios matter for G.
+    With ``estimate_focal`` the focal length is a seventh parameter and the pose block is returned.
+    """
+    K = _intrinsics(K)
+    T = _pose(T_world_from_cam, "T_world_from_cam")
+    X = _points(X_world)
+    n = X.shape[0]
+    R, c = T[:3, :3], T[:3, 3]
+    uv, z = _project(K, R, c, X)
+    _require_in_front(z, "X_world")
+    A = _design(K, R, c, X, uv, z, estimate_focal)
+    w = np.repeat(1.0 / _sigma(sigma_px, n) ** 2, 2)
+    N = A.T @ (A * w[:, None])
+    Aj = -A[:, :3].reshape(n, 2, 3)                     # d uv_j / d X_j (the centre column is its negative)
+    AtW = (A * w[:, None]).T.reshape(A.shape[1], n, 2)
+    H = np.einsum("unj,njk->unk", AtW, Aj).reshape(A.shape[1], 3 * n)   # A'W B
+    G = np.linalg.solve(N, H)
+    if factor is not None:
+        F = np.asarray(factor, float)
+        if F.ndim != 2 or F.shape[0] != 3 * n:
+            raise InvalidInput("factor", "bad_shape", f"must be ({3 * n}, m), got {F.shape}")
+        GF = G @ F
+        out = GF @ GF.T
+        return (0.5 * (out + out.T))[:6, :6]
+    S = np.asarray(Sigma_X, float)
+    if S.shape == (n, 3, 3):
+        Gb = G.reshape(-1, n, 3)
+        out = np.einsum("unj,njk,vnk->uv", Gb, S, Gb)
+    elif S.shape == (3 * n, 3 * n):
+        out = G @ S @ G.T
+    else:
+        raise InvalidInput("Sigma_X", "bad_shape", f"must be ({n}, 3, 3) or ({3 * n}, {3 * n}), got {S.shape}")
+    out = 0.5 * (out + out.T)
+    return out[:6, :6]
