@@ -41,3 +41,12 @@ def images_without_features(db: Database) -> list[int]:
     return [r["id"] for r in db.query(
         "SELECT image.id FROM image LEFT JOIN feature ON feature.image_id = image.id "
         "WHERE feature.image_id IS NULL ORDER BY image.id")]
+
+
+def images_with_features_among(db: Database, image_ids) -> list[int]:
+    """Those of ``image_ids`` that have a feature row."""
+    ids = [int(i) for i in image_ids]
+    if not ids:
+        return []
+    return [r["image_id"] for r in db.query(
+        f"SELECT image_id FROM feature WHERE image_id IN ({','.join('?' * len(ids))})", ids)]

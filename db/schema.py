@@ -111,3 +111,17 @@ def m0003_features(db: Database) -> None:
         pk="image_id", not_null={"count", "keypoints", "descriptors", "max_side_px"},
         foreign_keys=[("image_id", "image", "id")], strict=True,
     )
+
+
+@migrations(name="0004_landmarks_retrieval")
+def m0004_landmarks_retrieval(db: Database) -> None:
+    db["landmark"].create(
+        {"image_id": int, "count": int, "keypoint_index": bytes, "xyz_enu": bytes, "covariance": bytes},
+        pk="image_id", not_null={"count", "keypoint_index", "xyz_enu", "covariance"},
+        foreign_keys=[("image_id", "image", "id")], strict=True,
+    )
+    db["retrieval"].create(
+        {"image_id": int, "vocabulary": str, "dim": int, "vector": bytes},
+        pk="image_id", not_null={"vocabulary", "dim", "vector"},
+        foreign_keys=[("image_id", "image", "id")], strict=True,
+    )

@@ -20,6 +20,7 @@ from tqdm import tqdm
 
 from db import records
 from db.store import DatabaseError, Store, now_iso
+from mri3d import indexing
 from mri3d.camera import Rig
 from mri3d.errors import InputError, PoseRejected, StorageError
 from mri3d.geodesy import LocalFrame
@@ -132,9 +133,11 @@ def read_image_file(path: Path, expected_size_px: tuple[int, int]) -> tuple[byte
 class Ingestor:
     """Stores one :class:`DriveSource` into a :class:`Store`."""
 
-    def __init__(self, store: Store, source: DriveSource, project: str = "default", gates: Gates | None = None):
-        self.store, self.source, self.gates = store, source, gates or Gates()
+    def __init__(self, store: Store, source: DriveSource, project: str = "default", gates: Gates | None = None,
+                 features: bool = True):
+        self.store, self.source, self.gates, self.features = store, source, gates or Gates(), features
         self.frame, self.trajectory, self.drive_id, self.camera_ids = self._prepare(project)
+        self.project_id = self.store.one("SELECT project_id FROM drive WHERE id = ?", [self.drive_id])["project_id"]
 
     def _prepare(self, project_name: str):
         src = self.source
@@ -193,6 +196,7 @@ class Ingestor:
         files = {}
         for name, path in exposure.images.items():
             files[name] = read_image_file(path, self.source.rig.cameras[name].camera.size_px)
+        prepared = self._prepare_features(files, poses) if self.features else None
         records_by_camera = {}
         for name, (data, blob) in files.items():
             self.store.put_file(data, SUFFIXES[blob["media_type"]])
@@ -200,13 +204,31 @@ class Ingestor:
         rig = self.source.rig
         with self.store.write() as db:
             if rig.left in records_by_camera and rig.right in records_by_camera and len(records_by_camera) == 2:
-                _, created = records.insert_pair(db, self.drive_id, exposure.t_s, exposure.frame,
-                                                 records_by_camera[rig.left], records_by_camera[rig.right])
+                pair_id, created = records.insert_pair(db, self.drive_id, exposure.t_s, exposure.frame,
+                                                       records_by_camera[rig.left], records_by_camera[rig.right])
+                if created and prepared is not None:
+                    pair = db["pair"].get(pair_id)
+                    indexing.write_pair(db, pair["left_image_id"], pair["right_image_id"],
+                                        prepared[rig.left], prepared[rig.right])
                 return created
             created_any = False
-            for rec in records_by_camera.values():
-                created_any |= records.insert_single_image(db, self.drive_id, rec)[1]
+            for name, rec in records_by_camera.items():
+                image_id, created = records.insert_single_image(db, self.drive_id, rec)
+                if created and prepared is not None:
+                    indexing.write_single(db, image_id, prepared[name], self.project_id)
+                created_any |= created
             return created_any
+
+    def _prepare_features(self, files: dict, poses: dict) -> dict:
+        """Features and retrieval vectors of the exposure's images (before the transaction)."""
+        cams = self.source.rig.cameras
+        views = {name: (data, indexing.View(cams[name].camera.K, cams[name].camera.dist,
+                                            poses[name].T_enu_from_cam, cams[name].camera.size_px))
+                 for name, (data, _) in files.items()}
+        try:
+            return indexing.prepare(views)
+        except ValueError as exc:
+            raise SkipPair("unreadable_image", str(exc)) from exc
 
     def run(self, progress: bool = False) -> IngestReport:
         report = IngestReport(self.drive_id, self.source.name)
@@ -230,6 +252,8 @@ class Ingestor:
 
 
 def ingest(store: Store, source: DriveSource, project: str = "default", gates: Gates | None = None,
-           progress: bool = False) -> IngestReport:
-    """Store every trustworthy exposure of ``source``; see :class:`Ingestor`."""
-    return Ingestor(store, source, project, gates).run(progress)
+           progress: bool = False, features: bool = True) -> IngestReport:
+    """Store every trustworthy exposure of ``source``; see :class:`Ingestor`. With ``features`` (the
+    default) each image is stored with its SIFT features, landmarks and retrieval vector
+    (:mod:`mri3d.indexing`) in the same transaction; without, ``mri3d index`` adds them later."""
+    return Ingestor(store, source, project, gates, features).run(progress)
