@@ -24,10 +24,14 @@ def get_store():
 @bp.doc(summary="Relocalise a photo against the stored images", description="""\
 multipart/form-data with the image file as `photo` (JPEG or PNG, any size up
 to the server's limit: larger gives 413) and optionally a JSON part `camera`
-(`{"K": 3x3, "dist": [...]}`; without it the focal length is estimated). SIFT
-features are matched against the stored images, 2D-3D correspondences built
-by intersecting the stored rays, the pose found by PnP inside RANSAC and
-refined by resection. The answer has `position`, `R_enu_from_cam`,
+(`{"K": 3x3, "dist": [...]}`; without it the EXIF focal length is the start
+value, else the focal length is searched; either way it is estimated with the
+pose) and a JSON part `prior` (`{"lat_deg", "lon_deg", "radius_m"}`; default:
+the photo's EXIF GNSS, 100 m). The stored images nearest by VLAD (FAISS) are
+retrieved, their landmarks matched (RootSIFT, ratio test, mutual check) and
+verified by PnP RANSAC per image (look-alike places are refused), the pose
+found by PnP inside RANSAC and refined by resection; the covariance includes
+the stored poses' error. The answer has `position`, `R_enu_from_cam`,
 `attitude_deg`, `covariance`, `dop`, `inliers`, `reprojection_rms_px` and
 `matched_images`; too little evidence is refused (422) with the figures. Not
 an image: 415.""", responses={413: "Upload too large", 415: "Not an image", 422: "Refused: too little evidence"})
@@ -37,13 +41,17 @@ def relocalize_photo():
     upload = request.files.get("photo")
     if upload is None:
         raise InputError("a multipart file part named 'photo' is required", "photo")
-    camera = None
-    if "camera" in request.form:
-        try:
-            camera = json.loads(request.form["camera"])
-        except json.JSONDecodeError as exc:
-            raise InputError(f"is not valid JSON: {exc}", "camera") from exc
+    camera, prior = _json_part("camera"), _json_part("prior")
     data = upload.read()
     if not data or cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) is None:
         raise UnsupportedMediaError("is not a JPEG or PNG image that can be decoded", "photo")
-    return relocalize(get_store(), data, camera=camera)
+    return relocalize(get_store(), data, camera=camera, prior=prior)
+
+
+def _json_part(name: str):
+    if name not in request.form:
+        return None
+    try:
+        return json.loads(request.form[name])
+    except json.JSONDecodeError as exc:
+        raise InputError(f"is not valid JSON: {exc}", name) from exc

@@ -1,4 +1,4 @@
-"""Command line: SIFT features of the stored images and relocalising a new photo.
+"""Command line: features, landmarks and retrieval vectors of the stored images; relocalising a new photo.
 Registered on the ``mri3d`` group by :mod:`mri3d.cli`."""
 
 from __future__ import annotations
@@ -17,22 +17,28 @@ from mri3d.errors import InputError
 @click.option("--progress/--no-progress", default=True, show_default=True)
 @reports_errors
 def index_command(db_path, progress):
-    """Extract and store SIFT features for every stored image that has none yet."""
-    from mri3d.features import index_images
+    """Add SIFT features, 3D landmarks and retrieval vectors to every stored image that lacks them
+    (ingest stores them already; this brings older databases up to date)."""
+    from mri3d.indexing import index_images
 
     with open_store(db_path) as store:
-        n = index_images(store, progress=progress)
-    click.echo(f"indexed {n} images")
+        done = index_images(store, progress=progress)
+    click.echo(f"indexed: features for {done['features']} images, landmarks for {done['landmarks']}, "
+               f"retrieval vectors for {done['vectors']}")
 
 
 @main.command("relocalize")
 @click.argument("photo", type=click.Path(dir_okay=False))
 @db_option
 @click.option("--camera", "camera_file", type=click.Path(dir_okay=False),
-              help='JSON {"K": 3x3, "dist": [...]}; without it the focal length is estimated.')
+              help='JSON {"K": 3x3, "dist": [...]}; without it the EXIF focal length is refined, or the focal '
+                   'length is estimated.')
+@click.option("--near", nargs=3, type=float, metavar="LAT LON RADIUS_M",
+              help="search only stored images within RADIUS_M of (LAT, LON); default: the photo's EXIF GNSS.")
+@click.option("--no-exif", is_flag=True, help="ignore the photo's EXIF (focal length and GNSS).")
 @click.option("--json", "as_json", is_flag=True)
 @reports_errors
-def relocalize_command(photo, db_path, camera_file, as_json):
+def relocalize_command(photo, db_path, camera_file, near, no_exif, as_json):
     """Where was PHOTO taken? SIFT against the stored images, PnP, resection."""
     from mri3d.relocalize import relocalize
 
@@ -42,7 +48,8 @@ def relocalize_command(photo, db_path, camera_file, as_json):
     except (OSError, json.JSONDecodeError) as exc:
         raise InputError(f"cannot read the input: {exc}", "photo") from exc
     with open_store(db_path) as store:
-        out = relocalize(store, data, camera=camera)
+        prior = {"lat_deg": near[0], "lon_deg": near[1], "radius_m": near[2]} if near else None
+        out = relocalize(store, data, camera=camera, prior=prior, use_exif=not no_exif)
     if as_json:
         echo_json(out)
         return

@@ -1,49 +1,70 @@
 """Relocalise a new photo against the stored images: the images as a GPS where there is none (Liu et al.).
 
-Brute force, no retrieval index yet:
+1. Decode the photo, read its EXIF (:mod:`mri3d.exif`: focal length, GNSS), extract SIFT.
+2. Retrieve the ``retrieve`` stored images whose VLAD vectors are nearest (:mod:`mri3d.retrieval`,
+   FAISS), of which the best ``MATCH_TOP`` (one image per stereo pair) are matched; with a position prior (given, or the photo's EXIF GNSS) only images within its radius
+   (R*Tree) are searched.
+3. Match the photo with the landmarks of each candidate (RootSIFT, ratio test, mutual check): every
+   match is a 2D-3D correspondence with a stored landmark (:mod:`mri3d.indexing`).
+4. Spatial verification: PnP RANSAC per candidate. The candidate with most inliers fixes the place;
+   candidates whose own PnP centre agrees with it join; a candidate that verifies as well elsewhere
+   (look-alike places) makes the answer a refusal, not a guess.
+5. PnP RANSAC on the joined correspondences, then the least-squares resection
+   (:func:`adjustment.resection.resect`) on the inliers, re-selecting inliers with the refined pose and
+   dropping the blunders data snooping flags. The focal length is estimated with the pose unless the
+   caller gives the camera (the EXIF focal, when present, is the starting value instead of a search).
 
-1. decode the photo and extract its SIFT features (:mod:`mri3d.features`);
-2. rank every stored image that has features by the number of RootSIFT
-   ratio-test + mutual matches with the photo, keep the best ``max_candidates``
-   (of the best one's project);
-3. a photo keypoint matched in >= 2 candidates is a 3D point: the stored rays
-   (stored poses, undistorted stored keypoints) are intersected by
-   :func:`adjustment.intersection.intersect`; refused geometry is skipped, and the
-   worst ray is dropped while a ray misses the point by more than a few pixels;
-4. ``cv2.solvePnPRansac`` on those 2D-3D correspondences (the photo's camera if
-   given, else a focal guess 1.2 * max(w, h), principal point at the centre), then
-   the least-squares resection :func:`mri3d.resection.resect_photo` on the inliers
-   (focal estimated when the camera is unknown; the points are handed over as
-   EPSG:4979 through the project's ENU frame, which round-trips far below a mm),
-   dropping the blunders it flags.
-
-The answer is in the project's ENU frame (and geodetic / ECEF). The covariance is
-the resection's (image noise with sigma0 applied); it does not include the
-uncertainty of the intersected points or of the stored poses, so it is optimistic.
+Covariance (ENU, e n u theta_e theta_n theta_u): the resection's sigma0^2 (A'WA)^-1, which takes
+the independent noise of the photo's keypoints and of the landmarks as they show in the residuals,
+plus the error of the stored poses the landmarks hang from, common to all landmarks of one stored
+image or pair and propagated through the resection (``pose_covariance_from_points``). Both parts
+are returned under ``covariance_parts``.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
 from adjustment.errors import DegenerateGeometry, InvalidInput
-from adjustment.intersection import intersect
+from adjustment.resection import pose_covariance_from_points, resect
 from db import features as feature_rows
+from db import landmarks as landmark_rows
+from db import records
 from db.store import Store
 from mri3d.catalog import project_frame
 from mri3d.errors import GeometryError, InputError
-from mri3d.features import MAX_SIDE_PX, extract, match
+from mri3d.exif import camera_from_exif, read_exif
+from mri3d.features import extract, match
 from mri3d.measure import load_camera
 from mri3d.rectification import undistorted_pixels
-from mri3d.resection import ControlPoint, resect_photo
+from mri3d.resection import pose_report
+from mri3d.retrieval import index_for, vlad
 
-FOCAL_GUESS = 1.2            # focal length guess, in units of the longer image side
-MIN_ANGLE_DEG = 1.0          # intersection angle below which a stored-ray point is skipped
-RAY_RESIDUAL_PX = 2.0        # largest ray residual of an intersected point, in feature pixels
+QUERY_MAX_SIDE_PX = 1600     # the photo's features are extracted at most this large
+QUERY_MAX_FEATURES = 4000    # and at most this many
+MATCH_TOP = 5                # retrieved stored poses (a pair counts once) whose landmarks are matched
+FOCAL_GUESS = 1.2            # focal length guess without EXIF, in units of the longer image side
 PNP_THRESHOLD_PX = 3.0       # RANSAC reprojection threshold, in feature pixels
+MIN_VERIFIED = 12            # PnP inliers for a candidate to count as verified
+AGREE_M = 3.0                # verified candidates whose PnP centres are this close (or 10 % of the depth) agree
+AMBIGUOUS_RATIO = 0.5        # a disagreeing candidate with this fraction of the best's inliers: refuse
 MAX_RMS_PX = 3.0             # refuse a pose whose sigma0 exceeds this, in feature pixels
 MIN_SPREAD = 0.02            # refuse when the inliers' convex hull covers less of the photo than this
+PRIOR_RADIUS_M = 100.0       # search radius around an EXIF GNSS position (phone GNSS: 5-50 m)
+
+
+@dataclass
+class Candidate:
+    image_id: int
+    score: float                     # VLAD cosine
+    query_index: np.ndarray          # (m,) photo keypoints
+    xyz: np.ndarray                  # (m, 3) landmarks, ENU metres
+    reference: object                # the stored pose the landmarks hang from (pair id or image id)
+    inliers: int = 0
+    centre: np.ndarray | None = None
 
 
 def _decode(image_bytes) -> np.ndarray:
@@ -57,11 +78,15 @@ def _decode(image_bytes) -> np.ndarray:
     return img
 
 
-def _query_camera(camera, size) -> tuple[np.ndarray, np.ndarray, bool]:
+def _query_camera(camera, exif, size) -> tuple[np.ndarray, np.ndarray, str]:
+    """(K, dist, source) with source 'given', 'exif' (start value, refined) or 'guess' (searched)."""
     w, h = size
     if camera is None:
+        from_exif = camera_from_exif(exif) if exif is not None else None
+        if from_exif is not None and (exif.width_px, exif.height_px) == (w, h):
+            return np.array(from_exif["K"], float), np.zeros(5), "exif"
         f = FOCAL_GUESS * max(w, h)
-        return np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1.0]]), np.zeros(5), False
+        return np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1.0]]), np.zeros(5), "guess"
     try:
         K = np.asarray(camera["K"], float).reshape(3, 3)
         dist = np.asarray(camera.get("dist", [0, 0, 0, 0, 0]), float).ravel()
@@ -69,172 +94,244 @@ def _query_camera(camera, size) -> tuple[np.ndarray, np.ndarray, bool]:
         raise InputError("needs K (3x3) and optionally dist", "camera") from exc
     if not (np.all(np.isfinite(K)) and np.all(np.isfinite(dist)) and K[0, 0] > 0 and K[1, 1] > 0):
         raise InputError("K and dist must be finite, with positive focal lengths", "camera")
-    return K, dist, True
+    return K, dist, "given"
 
 
-def _rank(store: Store, desc: np.ndarray, ratio: float) -> list[tuple[int, np.ndarray]]:
-    """(image id, (M, 2) matches query -> stored) for every image with features, most matches first."""
-    out = []
-    for image_id in feature_rows.images_with_features(store.db):
-        kp_desc = feature_rows.get_features(store.db, image_id)
-        pairs = match(desc, kp_desc[1], ratio)
-        out.append((image_id, pairs))
-    out.sort(key=lambda t: (-len(t[1]), t[0]))
-    return out
+def _prior_ids(store: Store, prior: dict) -> list[int]:
+    try:
+        lat, lon = float(prior["lat_deg"]), float(prior["lon_deg"])
+        radius = float(prior.get("radius_m", PRIOR_RADIUS_M))
+    except (KeyError, TypeError, ValueError) as exc:
+        raise InputError("needs lat_deg, lon_deg and optionally radius_m", "prior") from exc
+    if not (-90 <= lat <= 90 and -180 <= lon <= 180 and 0 < radius < 1e6):
+        raise InputError("lat_deg in [-90, 90], lon_deg in [-180, 180], 0 < radius_m < 1e6", "prior")
+    dlat = radius / 111_000.0
+    dlon = radius / (111_000.0 * max(0.01, np.cos(np.radians(lat))))
+    return [r["id"] for r in records.image_ids(store.db, bbox=(lat - dlat, lon - dlon, lat + dlat, lon + dlon))]
 
 
-def _points_3d(store, candidates, max_side_px):
-    """{query keypoint index: (X_enu (3,), rays used)} by intersecting the stored rays."""
-    cams, obs = {}, {}
-    for image_id, pairs in candidates:
-        cam = load_camera(store, image_id)
-        kp = feature_rows.get_features(store.db, image_id)[0]
-        scale = max(1.0, max(cam.size_px) / max_side_px)
-        cams[image_id] = (cam, scale)
-        uv = undistorted_pixels(kp[pairs[:, 1]].astype(float), cam.K, cam.dist) if len(pairs) else np.zeros((0, 2))
-        for (q, _), p in zip(pairs, uv):
-            obs.setdefault(int(q), []).append((image_id, p))
-    points = {}
-    for q, rays in obs.items():
-        while len(rays) >= 2:
-            Ks = np.array([cams[i][0].K for i, _ in rays])
-            Ts = np.array([cams[i][0].T_enu_from_cam for i, _ in rays])
-            uv = np.array([p for _, p in rays])
-            try:
-                r = intersect(Ks, Ts, uv, sigma_px=1.0, min_angle_deg=MIN_ANGLE_DEG)
-            except (DegenerateGeometry, InvalidInput):
-                break
-            limit = np.array([RAY_RESIDUAL_PX * cams[i][1] for i, _ in rays])
-            miss = np.linalg.norm(r.residuals_px, axis=1) / limit
-            if np.all(miss <= 1.0):
-                points[q] = (r.X, len(rays))
-                break
-            rays = [ray for k, ray in enumerate(rays) if k != int(np.argmax(miss))]
-    return points
+def _candidate(store: Store, image_id: int, score: float, desc: np.ndarray, ratio: float) -> Candidate | None:
+    lms = landmark_rows.get_landmarks(store.db, image_id)
+    feats = feature_rows.get_features(store.db, image_id)
+    if lms is None or feats is None or len(lms[0]) < 2:
+        return None
+    idx, xyz, _ = lms
+    pairs = match(desc, feats[1][idx], ratio)
+    pair = store.one("SELECT id FROM pair WHERE left_image_id = ? OR right_image_id = ?", [image_id, image_id])
+    return Candidate(image_id, score, pairs[:, 0], xyz[pairs[:, 1]], ("pair", pair["id"]) if pair else ("image", image_id))
 
 
-def _pnp(X, px, K, dist, threshold):
-    return cv2.solvePnPRansac(X.astype(np.float64), px.astype(np.float64), K, dist, iterationsCount=2000,
-                              reprojectionError=float(threshold), confidence=0.9999, flags=cv2.SOLVEPNP_EPNP)
+def _one_per_pose(store: Store, hits: list[tuple[int, float]]) -> list[tuple[int, float]]:
+    """The first MATCH_TOP hits, one image per stereo pair (both images hold the same landmarks)."""
+    out, seen = [], set()
+    for image_id, score in hits:
+        pair = store.one("SELECT id FROM pair WHERE left_image_id = ? OR right_image_id = ?", [image_id, image_id])
+        key = ("pair", pair["id"]) if pair else ("image", image_id)
+        if key not in seen:
+            seen.add(key)
+            out.append((image_id, score))
+    return out[:MATCH_TOP]
+
+
+def _pnp(X, px, K, dist, threshold, iterations=1000):
+    if len(X) < 6:
+        return False, None, None, None
+    centre = X.mean(axis=0)
+    ok, rvec, tvec, inl = cv2.solvePnPRansac((X - centre).astype(np.float64), px.astype(np.float64), K, dist,
+                                             iterationsCount=iterations, reprojectionError=float(threshold),
+                                             confidence=0.9999, flags=cv2.SOLVEPNP_EPNP)
+    if not ok or inl is None:
+        return False, None, None, None
+    R_cw = cv2.Rodrigues(rvec)[0]
+    return True, inl.ravel(), centre - R_cw.T @ tvec.ravel(), R_cw
 
 
 def _focal_search(X, px, K, threshold) -> np.ndarray:
-    """K with the focal length (from 0.4 to 4 times the guess's image side) whose PnP RANSAC has the most
-    inliers, refined on a finer grid; the resection then estimates it by least squares."""
+    """K with the focal length (0.4 to 4 times the guess's image side) whose PnP RANSAC has most inliers."""
     def inliers(f):
         Kf = K.copy()
         Kf[0, 0] = Kf[1, 1] = f
-        ok, _, _, inl = _pnp(X, px, Kf, None, threshold)
-        return 0 if (not ok or inl is None) else len(inl)
+        ok, inl, _, _ = _pnp(X, px, Kf, None, threshold, 300)
+        return 0 if not ok else len(inl)
 
     side = K[0, 0] / FOCAL_GUESS
-    grid = side * np.geomspace(0.4, 4.0, 25)
-    best = max(grid, key=inliers)
-    fine = best * np.geomspace(0.95, 1.05, 11)
-    f = max(fine, key=inliers)
+    best = max(side * np.geomspace(0.4, 4.0, 25), key=inliers)
+    f = max(best * np.geomspace(0.95, 1.05, 11), key=inliers)
     out = K.copy()
     out[0, 0] = out[1, 1] = f
     return out
 
 
+def _verify(cands: list[Candidate], kp, K, dist, threshold) -> list[Candidate]:
+    for c in cands:
+        ok, inl, centre, _ = _pnp(c.xyz, kp[c.query_index], K, dist, threshold, 500)
+        c.inliers, c.centre = (len(inl), centre) if ok else (0, None)
+    return sorted([c for c in cands if c.inliers >= MIN_VERIFIED], key=lambda c: -c.inliers)
+
+
+def _agreeing(verified: list[Candidate]) -> tuple[list[Candidate], list[Candidate]]:
+    best = verified[0]
+    depth = float(np.median(np.linalg.norm(best.xyz - best.centre, axis=1)))
+    limit = max(AGREE_M, 0.1 * depth)
+    near = [c for c in verified if np.linalg.norm(c.centre - best.centre) <= limit]
+    far = [c for c in verified if np.linalg.norm(c.centre - best.centre) > limit]
+    return near, far
+
+
 def _hull_fraction(px: np.ndarray, size) -> float:
     if len(px) < 3:
         return 0.0
-    hull = cv2.convexHull(px.astype(np.float32))
-    return float(cv2.contourArea(hull)) / float(size[0] * size[1])
+    return float(cv2.contourArea(cv2.convexHull(px.astype(np.float32)))) / float(size[0] * size[1])
 
 
-def relocalize(store: Store, image_bytes, camera: dict | None = None, max_candidates: int = 8,
-               min_inliers: int = 20, ratio: float = 0.8, max_side_px: int = MAX_SIDE_PX,
-               sigma_px: float = 1.0) -> dict:
-    """The pose of a new photo from the stored images (see the module docstring).
+def _stored_pose_factor(store: Store, refs: list, X: np.ndarray) -> np.ndarray:
+    """F (3n, 6 m) with F F' the landmarks' covariance from the m stored poses they hang from."""
+    keys = sorted(set(refs))
+    F = np.zeros((3 * len(X), 6 * len(keys)))
+    for k, key in enumerate(keys):
+        kind, ref_id = key
+        image_id = store.one("SELECT left_image_id FROM pair WHERE id = ?", [ref_id])["left_image_id"] \
+            if kind == "pair" else ref_id
+        cam = load_camera(store, image_id)
+        w, V = np.linalg.eigh(0.5 * (cam.covariance + cam.covariance.T))
+        S = V * np.sqrt(np.clip(w, 0, None))
+        c = cam.T_enu_from_cam[:3, 3]
+        for j in [j for j, r in enumerate(refs) if r == key]:
+            d = X[j] - c
+            L = np.hstack([np.eye(3), -np.array([[0, -d[2], d[1]], [d[2], 0, -d[0]], [-d[1], d[0], 0]])])
+            F[3 * j:3 * j + 3, 6 * k:6 * k + 6] = L @ S
+    return F
 
-    ``camera`` is {K, dist} of the photo in its full-resolution pixels, or None (focal length estimated).
-    Raises InputError (field 'photo' or 'camera') for bad input, GeometryError when no trustworthy pose
-    can be given (too few inliers, poorly spread inliers, large residuals), with the figures.
+
+def relocalize(store: Store, image_bytes, camera: dict | None = None, prior: dict | None = None,
+               use_exif: bool = True, retrieve: int = 10, min_inliers: int = 20, ratio: float = 0.8,
+               sigma_px: float = 1.0, max_side_px: int = QUERY_MAX_SIDE_PX) -> dict:
+    """The pose of a new photo from the stored landmarks (see the module docstring).
+
+    ``camera`` {K, dist} in the photo's full-resolution pixels, or None (EXIF focal or estimated);
+    ``prior`` {lat_deg, lon_deg, radius_m} narrows the search, by default the photo's EXIF GNSS.
+    Raises InputError (field 'photo', 'camera' or 'prior') for bad input, GeometryError when no
+    trustworthy pose can be given (too few inliers, poor geometry, look-alike places), with the figures.
     """
-    if not (isinstance(max_candidates, int) and max_candidates >= 2):
-        raise InputError("must be an integer >= 2", "max_candidates")
+    if not (isinstance(retrieve, int) and retrieve >= 1):
+        raise InputError("must be an integer >= 1", "retrieve")
     gray = _decode(image_bytes)
     h, w = gray.shape[:2]
-    K, dist, known = _query_camera(camera, (w, h))
+    exif = read_exif(bytes(image_bytes)) if use_exif else None
+    K, dist, camera_source = _query_camera(camera, exif, (w, h))
+    prior_source = "given" if prior is not None else None
+    if prior is None and exif is not None and exif.has_gnss():
+        prior, prior_source = {"lat_deg": exif.lat_deg, "lon_deg": exif.lon_deg, "radius_m": PRIOR_RADIUS_M}, "exif"
     qscale = max(1.0, max(w, h) / max_side_px)
-    kp, desc = extract(gray, max_side_px)
-    if len(kp) < min_inliers:
-        raise GeometryError(f"the photo has {len(kp)} keypoints, fewer than the {min_inliers} inliers needed",
-                            "photo")
-    ranked = _rank(store, desc, ratio)
-    if not ranked:
-        raise GeometryError("no stored image has features (index the images first)", "photo")
-    project_id = load_camera(store, ranked[0][0]).project_id
-    candidates = [(i, p) for i, p in ranked if len(p) > 0 and load_camera(store, i).project_id == project_id]
-    candidates = candidates[:max_candidates]
-    matched = [{"image_id": int(i), "matches": int(len(p))} for i, p in candidates]
-    points = _points_3d(store, candidates, max_side_px)
-    figures = f"{len(points)} 2D-3D correspondences from {len(candidates)} candidate images " \
-              f"(best {matched[0]['matches'] if matched else 0} matches)"
-    if len(points) < max(min_inliers, 6):
-        raise GeometryError(f"too few correspondences: {figures}; {min_inliers} inliers needed", "photo")
-    q_idx = np.array(sorted(points))
-    X = np.array([points[q][0] for q in q_idx])
-    px = kp[q_idx].astype(float)
-    centre = X.mean(axis=0)
     threshold = PNP_THRESHOLD_PX * qscale
-    if not known:
-        K = _focal_search(X - centre, px, K, threshold)
-    ok, rvec, tvec, inl = _pnp(X - centre, px, K, dist, threshold)
-    n_inl = 0 if (not ok or inl is None) else len(inl)
+    kp, desc = extract(gray, max_side_px, QUERY_MAX_FEATURES)
+    if len(kp) < min_inliers:
+        raise GeometryError(f"the photo has {len(kp)} keypoints, fewer than the {min_inliers} inliers needed", "photo")
+    allowed = _prior_ids(store, prior) if prior is not None else None
+    if allowed is not None and not allowed:
+        raise GeometryError(f"no stored image within {prior.get('radius_m', PRIOR_RADIUS_M):g} m of the prior "
+                            f"position ({prior_source}); pass no prior to search everywhere", "prior")
+    hits = index_for(store).search(vlad(desc), retrieve, allowed)
+    if not hits:
+        raise GeometryError("no stored image has a retrieval vector (run `mri3d index`)", "photo")
+    cands = [c for c in (_candidate(store, i, s, desc, ratio) for i, s in _one_per_pose(store, hits)) if c is not None]
+    project_id = load_camera(store, hits[0][0]).project_id
+    cands = [c for c in cands if load_camera(store, c.image_id).project_id == project_id]
+    matched = [{"image_id": c.image_id, "retrieval_score": round(c.score, 4), "matches": int(len(c.xyz))} for c in cands]
+    best_matches = max((len(c.xyz) for c in cands), default=0)
+    if best_matches < min_inliers:
+        raise GeometryError(f"too few matches: the best of {len(cands)} retrieved images shares {best_matches} "
+                            f"landmarks with the photo, {min_inliers} needed", "photo")
+    if camera_source == "guess":
+        top = max(cands, key=lambda c: len(c.xyz))
+        K = _focal_search(top.xyz, kp[top.query_index], K, threshold)
+    verified = _verify(cands, kp, K, dist, threshold)
+    for m, c in zip(matched, cands):
+        m["verified_inliers"] = int(c.inliers)
+    if not verified:
+        raise GeometryError(f"no retrieved image verifies geometrically (best {best_matches} matches, "
+                            f"fewer than {MIN_VERIFIED} PnP inliers in each)", "photo")
+    near, far = _agreeing(verified)
+    rival = [c for c in far if c.inliers >= max(min_inliers, AMBIGUOUS_RATIO * verified[0].inliers)]
+    if rival:
+        d = float(np.linalg.norm(rival[0].centre - verified[0].centre))
+        raise GeometryError(f"ambiguous: image {verified[0].image_id} ({verified[0].inliers} inliers) and image "
+                            f"{rival[0].image_id} ({rival[0].inliers} inliers) place the photo {d:.1f} m apart "
+                            "(look-alike places)", "photo")
+    return _solve(store, near, kp, K, dist, camera_source, threshold, qscale, (w, h), min_inliers, sigma_px,
+                  project_id, {"matched_images": matched, "keypoints": int(len(kp)), "camera_source": camera_source,
+                               "prior": None if prior is None else {**prior, "source": prior_source}})
+
+
+def _gather(near: list[Candidate], kp):
+    seen, q, X, refs = set(), [], [], []
+    for c in near:
+        for qi, x in zip(c.query_index, c.xyz):
+            if int(qi) not in seen:
+                seen.add(int(qi))
+                q.append(int(qi))
+                X.append(x)
+                refs.append(c.reference)
+    return np.array(q), np.array(X), refs
+
+
+def _solve(store, near, kp, K, dist, camera_source, threshold, qscale, size, min_inliers, sigma_px, project_id, info):
+    q_idx, X, refs = _gather(near, kp)
+    px_raw = kp[q_idx].astype(float)
+    estimate_focal = camera_source != "given"
+    ok, inl, _, _ = _pnp(X, px_raw, K, dist, threshold, 2000)
+    n_inl = 0 if not ok else len(inl)
+    figures = f"{len(q_idx)} correspondences from {len(near)} agreeing images"
     if n_inl < min_inliers:
         raise GeometryError(f"{n_inl} PnP inliers, fewer than {min_inliers}: {figures}", "photo")
+    uv = undistorted_pixels(px_raw, K, dist)
     sel = np.zeros(len(q_idx), bool)
-    sel[inl.ravel()] = True
-    frame = project_frame(store, project_id)
-    geo_all = frame.geodetic_from_enu(X)  # lat, lon, h
-    cam_dict = {"K": K.tolist(), "dist": dist.tolist(), "size": [w, h]}
-    out, n_inl = None, 0
+    sel[inl] = True
+    T0, r = None, None
     for _ in range(6):
-        pts = [ControlPoint(str(int(q_idx[k])), px[k], np.array([geo_all[k, 1], geo_all[k, 0], geo_all[k, 2]]))
-               for k in np.flatnonzero(sel)]
-        if len(pts) < min_inliers:
-            out, n_inl = None, len(pts)
+        if sel.sum() < min_inliers:
             break
         try:
-            out = resect_photo(cam_dict, pts, "EPSG:4979", frame, sigma_px=sigma_px, estimate_focal=not known)
-        except GeometryError as exc:
-            raise GeometryError(f"the resection failed ({exc.reason}): {len(pts)} inliers, {figures}",
-                                "photo") from exc
-        n_inl, used = len(pts), sel.copy()
-        # re-select on all correspondences with the refined pose (and focal), then drop flagged blunders
-        T = np.array(out["T_enu_from_cam"])
-        K_now = K.copy()
-        if not known and out["focal_px"]:
-            K_now[:2, :2] *= out["focal_px"] / K[0, 0]
-            K, cam_dict["K"] = K_now, K_now.tolist()
+            r = resect(K, uv[sel], X[sel], sigma_px=sigma_px * qscale, T_init=T0, estimate_focal=estimate_focal)
+        except (DegenerateGeometry, InvalidInput) as exc:
+            raise GeometryError(f"the resection failed ({exc}): {int(sel.sum())} inliers, {figures}", "photo") from exc
+        used = sel.copy()
+        if estimate_focal and r.focal_px:
+            scale = r.focal_px / K[0, 0]
+            K = K.copy()
+            K[:2, :2] *= scale
+            uv = undistorted_pixels(px_raw, K, dist)
+        T = r.T_world_from_cam
         R_cw = T[:3, :3].T
-        proj, _ = cv2.projectPoints(X, cv2.Rodrigues(R_cw)[0], -R_cw @ T[:3, 3], K_now, dist)
-        err = np.linalg.norm(proj.reshape(-1, 2) - px, axis=1)
-        depth = (X - T[:3, 3]) @ T[:3, 2]
-        new = (err < PNP_THRESHOLD_PX * qscale) & (depth > 0)
-        blunders = [int(b) for b in out["blunders"]]
-        new &= ~np.isin(q_idx, blunders)
-        if np.array_equal(new, sel):
+        proj, _ = cv2.projectPoints(X, cv2.Rodrigues(R_cw)[0], -R_cw @ T[:3, 3], K, dist)
+        err = np.linalg.norm(proj.reshape(-1, 2) - px_raw, axis=1)
+        new = (err < threshold) & ((X - T[:3, 3]) @ T[:3, 2] > 0)
+        new[np.flatnonzero(used)[list(r.blunders)]] = False
+        T0 = T
+        if np.array_equal(new, used):
             break
         sel = new
-    if out is None or n_inl < min_inliers:
-        raise GeometryError(f"{n_inl} inliers after refinement, fewer than {min_inliers}: {figures}", "photo")
-    spread = _hull_fraction(px[used], (w, h))
+    if r is None or used.sum() < min_inliers:
+        raise GeometryError(f"{int(sel.sum())} inliers after refinement, fewer than {min_inliers}: {figures}", "photo")
+    n_inl = int(used.sum())
+    spread = _hull_fraction(px_raw[used], size)
     if spread < MIN_SPREAD:
         raise GeometryError(f"the {n_inl} inliers cover {100 * spread:.2f} % of the photo, less than "
                             f"{100 * MIN_SPREAD:.0f} %: poor geometry ({figures})", "photo")
-    if out["sigma0_px"] > MAX_RMS_PX * qscale:
-        raise GeometryError(f"reprojection rms {out['sigma0_px']:.2f} px over {n_inl} inliers exceeds "
+    if r.sigma0_px > MAX_RMS_PX * qscale:
+        raise GeometryError(f"reprojection rms {r.sigma0_px:.2f} px over {n_inl} inliers exceeds "
                             f"{MAX_RMS_PX * qscale:.2f} px ({figures})", "photo")
+    refs_used = [refs[j] for j in np.flatnonzero(used)]
+    F = _stored_pose_factor(store, refs_used, X[used])
+    cov_pose = pose_covariance_from_points(K, r.T_world_from_cam, X[used], sigma_px=1.0,
+                                           estimate_focal=estimate_focal, factor=F)
+    cov = r.covariance + cov_pose
+    frame = project_frame(store, project_id)
     return {
-        "position": out["position"], "enu_origin": out["enu_origin"], "project_id": int(project_id),
-        "R_enu_from_cam": out["R_enu_from_cam"], "T_enu_from_cam": out["T_enu_from_cam"],
-        "attitude_deg": out["attitude_deg"], "covariance": out["covariance"], "sigma": out["sigma"],
-        "dop": out["dop"], "inliers": n_inl, "correspondences": int(len(q_idx)),
-        "inlier_spread": spread, "reprojection_rms_px": float(out["sigma0_px"]),
-        "focal_px": out["focal_px"] if not known else float(K[0, 0]), "focal_estimated": not known,
-        "keypoints": int(len(kp)), "matched_images": matched,
+        **pose_report(frame, r.T_world_from_cam, cov), "project_id": int(project_id),
+        "covariance_parts": {"observations": r.covariance.tolist(), "stored_poses": cov_pose.tolist()},
+        "dop": r.dop, "inliers": n_inl, "correspondences": int(len(q_idx)), "inlier_spread": spread,
+        "reprojection_rms_px": float(r.sigma0_px), "variance_factor": float(r.sigma0),
+        "focal_px": float(K[0, 0]), "focal_sigma_px": r.focal_sigma_px, "focal_estimated": estimate_focal,
+        "agreeing_images": [c.image_id for c in near], **info,
     }

@@ -175,25 +175,29 @@ def resect_photo(camera: dict, points: list[ControlPoint], crs: str, frame: Loca
         raise GeometryError(exc.reason, "control_points") from exc
     except InvalidInput as exc:
         raise InputError(exc.reason, exc.field) from exc
-    T = r.T_world_from_cam
+    return {**pose_report(frame, r.T_world_from_cam, r.covariance), "sigma0_px": r.sigma0_px, "variance_factor": r.sigma0,
+            "dop": r.dop,
+            "residuals_px": [{"id": p.id, "residual_px": r.residuals_px[k].tolist(),
+                              "standardized": r.standardized_residuals[k].tolist(),
+                              "redundancy": r.redundancy[k].tolist()} for k, p in enumerate(points)],
+            "blunders": [points[k].id for k in r.blunders],
+            "iterations": r.iterations,
+            "focal_px": r.focal_px, "focal_sigma_px": r.focal_sigma_px,
+            "control_points": len(points)}
+
+
+def pose_report(frame: LocalFrame, T_enu_from_cam: np.ndarray, covariance: np.ndarray) -> dict:
+    """A camera pose as the API reports it: position (geodetic, ECEF, ENU), rotation, attitude, covariance, sigmas."""
+    T = np.asarray(T_enu_from_cam, float)
     lat, lon, hh = frame.geodetic_from_enu(T[:3, 3][None])[0]
-    sigma = np.sqrt(np.diag(r.covariance))
+    sigma = np.sqrt(np.diag(covariance))
     return {
         "position": {"lat_deg": float(lat), "lon_deg": float(lon), "h_m": float(hh),
                      "ecef_m": frame.ecef_from_enu(T[:3, 3][None])[0].tolist(), "enu_m": T[:3, 3].tolist()},
         "enu_origin": {"lat_deg": frame.lat_deg, "lon_deg": frame.lon_deg, "h_m": frame.h_m},
         "R_enu_from_cam": T[:3, :3].tolist(), "T_enu_from_cam": T.tolist(),
         "attitude_deg": attitude_deg(T[:3, :3]),
-        "sigma0_px": r.sigma0_px, "variance_factor": r.sigma0,
         "covariance": {"frame": "enu", "order": ["e_m", "n_m", "u_m", "theta_e_rad", "theta_n_rad", "theta_u_rad"],
-                       "matrix": r.covariance.tolist()},
+                       "matrix": np.asarray(covariance).tolist()},
         "sigma": {"enu_m": sigma[:3].tolist(), "attitude_deg": np.degrees(sigma[3:]).tolist()},
-        "dop": r.dop,
-        "residuals_px": [{"id": p.id, "residual_px": r.residuals_px[k].tolist(),
-                          "standardized": r.standardized_residuals[k].tolist(),
-                          "redundancy": r.redundancy[k].tolist()} for k, p in enumerate(points)],
-        "blunders": [points[k].id for k in r.blunders],
-        "iterations": r.iterations,
-        "focal_px": r.focal_px, "focal_sigma_px": r.focal_sigma_px,
-        "control_points": len(points),
     }

@@ -13,7 +13,8 @@ import pytest
 from db import features as feature_rows
 from db.store import Store
 from mri3d.errors import GeometryError, InputError
-from mri3d.features import extract, index_images, match
+from mri3d.features import extract, match
+from mri3d.indexing import index_images
 from mri3d.ingest import ingest
 from mri3d.manifest import load_manifest
 from mri3d.relocalize import relocalize
@@ -72,9 +73,8 @@ def synthetic(tmp_path_factory):
     store = Store(tmp / "db.sqlite")
     report = ingest(store, load_manifest(photo_set(tmp, camera, images)))
     assert report.stored == 6, report.summary()
-    assert feature_rows.images_without_features(store.db) == [1, 2, 3, 4, 5, 6]
-    assert index_images(store) == 6
-    assert feature_rows.images_without_features(store.db) == [] and index_images(store) == 0
+    assert feature_rows.images_without_features(store.db) == []  # stored at ingest, with the pair
+    assert index_images(store) == {"features": 0, "landmarks": 0, "vectors": 0}
     T_new = look([5.1, 0.35, 0.25], 24.0, -8.0)  # between the stored views, off their track
     ok, png = cv2.imencode(".png", scene.render(K_SYN, T_new, SIZE, gray=True))
     yield store, T_new, png.tobytes()
@@ -105,7 +105,7 @@ def test_relocalise_synthetic_view(synthetic):
     print(f"synthetic, known K: {d_pos * 100:.2f} cm, {d_rot:.4f} deg, {r['inliers']} inliers of "
           f"{r['correspondences']}, rms {r['reprojection_rms_px']:.3f} px, {dt:.2f} s, {r['matched_images']}")
     assert d_pos < 0.05 and d_rot < 0.2
-    assert r["inliers"] >= 20 and len(r["matched_images"]) == 6
+    assert r["inliers"] >= 20 and len(r["matched_images"]) == 5  # MATCH_TOP of the six stored views
     assert set(r["position"]) == {"lat_deg", "lon_deg", "h_m", "ecef_m", "enu_m"}
     assert np.all(np.isfinite(r["covariance"]["matrix"]))
 
@@ -152,38 +152,31 @@ def read_strecha_camera(path: Path):
 
 
 @pytest.mark.skipif(not STRECHA.is_dir(), reason="../shared/data/strecha_fountain_P11 is not available")
-def test_strecha_fountain_leave_one_out(tmp_path):
+@pytest.mark.parametrize("q", [0, 5, 10])
+def test_strecha_fountain_leave_one_out(tmp_path, q):
+    """Store the ten other photos with their true cameras (features, landmarks and vectors at ingest),
+    relocalise photo q with its true K; the full table of all eleven is bench/relocalize_eval.py's."""
     folder = next(STRECHA.rglob("0000.jpg")).parent
     cams = {k: read_strecha_camera(next(STRECHA.rglob(f"{k:04d}.jpg.camera"))) for k in range(11)}
     K, _, size = cams[0]
     camera = {"K": K.tolist(), "size_px": list(size), "dist": [0, 0, 0, 0, 0]}
-    images = [(folder / f"{k:04d}.jpg", cams[k][1]) for k in range(11)]
+    images = [(folder / f"{k:04d}.jpg", cams[k][1]) for k in range(11) if k != q]
     t0 = time.perf_counter()
     with Store(tmp_path / "db.sqlite") as store:
-        assert ingest(store, load_manifest(photo_set(tmp_path, camera, images,
-                                                     {"lat_deg": 46.519, "lon_deg": 6.566, "h_m": 400.0}))).stored == 11
-        index_images(store, max_side_px=1200, max_features=5000)
-        t_index = time.perf_counter() - t0
-        results = []
-        for q, known in ((0, True), (3, True), (6, True), (10, True), (5, False)):  # leave one out: the query's features are removed while it is relocalised
-            kept = feature_rows.get_features(store.db, q + 1)
-            with store.write() as db:
-                db.execute("DELETE FROM feature WHERE image_id = ?", [q + 1])
-            t1 = time.perf_counter()
-            try:
-                r = relocalize(store, (folder / f"{q:04d}.jpg").read_bytes(), camera={"K": K.tolist()} if known else None, max_side_px=1200)
-                d_pos = float(np.linalg.norm(np.array(r["position"]["enu_m"]) - cams[q][1][:3, 3]))
-                d_rot = rotation_error_deg(r["R_enu_from_cam"], cams[q][1][:3, :3])
-                info = f"focal {r['focal_px']:.1f} px{'' if known else ' (estimated)'}, {r['inliers']} inliers, rms {r['reprojection_rms_px']:.2f} px"
-            except GeometryError as exc:
-                d_pos, d_rot, info = np.inf, np.inf, f"refused: {exc}"
-            results.append((d_pos, d_rot))
-            print(f"fountain {q:04d}: {d_pos * 100:.1f} cm, {d_rot:.3f} deg, {info}, {time.perf_counter() - t1:.1f} s")
-            with store.write() as db:
-                feature_rows.put_features(db, q + 1, *kept, 1200)
-    print(f"fountain: ingest + index {t_index:.1f} s, total {time.perf_counter() - t0:.1f} s")
-    good = [p < 0.25 and r < 2.0 for p, r in results]
-    assert sum(good) / len(good) >= 0.75
+        origin = {"lat_deg": 46.519, "lon_deg": 6.566, "h_m": 400.0}
+        assert ingest(store, load_manifest(photo_set(tmp_path, camera, images, origin))).stored == 10
+        t1 = time.perf_counter()
+        r = relocalize(store, (folder / f"{q:04d}.jpg").read_bytes(), camera={"K": K.tolist()})
+        d_pos = float(np.linalg.norm(np.array(r["position"]["enu_m"]) - cams[q][1][:3, 3]))
+        d_rot = rotation_error_deg(r["R_enu_from_cam"], cams[q][1][:3, :3])
+        print(f"fountain {q:04d}: {d_pos * 100:.2f} cm, {d_rot:.4f} deg, {r['inliers']} inliers, "
+              f"rms {r['reprojection_rms_px']:.2f} px, sigma {np.round(r['sigma']['enu_m'], 4)} m, "
+              f"ingest {t1 - t0:.1f} s, query {time.perf_counter() - t1:.2f} s")
+    assert d_pos < 0.25 and d_rot < 2.0
+    # the true camera within 4 sigma of the answer (the covariance is not optimistic)
+    C = np.array(r["covariance"]["matrix"])[:3, :3]
+    e = np.array(r["position"]["enu_m"]) - cams[q][1][:3, 3]
+    assert float(e @ np.linalg.solve(C, e)) < 4.0 ** 2 * 3
 
 
 def test_relocalise_over_http_and_cli(synthetic, tmp_path):
