@@ -401,3 +401,17 @@ def pose_covariance_from_points(K, T_world_from_cam, X_world, Sigma_X=None, sigm
         raise InvalidInput("Sigma_X", "bad_shape", f"must be ({n}, 3, 3) or ({3 * n}, {3 * n}), got {S.shape}")
     out = 0.5 * (out + out.T)
     return out[:6, :6]
+
+
+def projected_point_variance(K, T_world_from_cam, X_world, Sigma_X) -> np.ndarray:
+    """(n,) variance per image coordinate, px^2, that the points' own covariances (n, 3, 3) give
+    their projections: trace(B_j Sigma_j B_j') / 2 with B_j = d uv_j / d X_j."""
+    K = _intrinsics(K)
+    T = _pose(T_world_from_cam, "T_world_from_cam")
+    X = _points(X_world)
+    R, c = T[:3, :3], T[:3, 3]
+    uv, z = _project(K, R, c, X)
+    _require_in_front(z, "X_world")
+    Aj = -_design(K, R, c, X, uv, z, False)[:, :3].reshape(X.shape[0], 2, 3)
+    return np.einsum("nij,njk,nik->n", Aj, np.asarray(Sigma_X, float), Aj) / 2.0
+

@@ -91,9 +91,12 @@ def _print_report(report, as_json: bool) -> None:
               type=click.Choice(["EGM96", "EGM2008", "ellipsoidal"]), help="Datum of the OXTS altitudes.")
 @click.option("--project", default="default", show_default=True)
 @click.option("--max-gap-s", default=1.0, show_default=True, help="Longest trajectory gap to interpolate across.")
+@click.option("--features/--no-features", default=True, show_default=True,
+              help="Store SIFT features, landmarks and retrieval vectors with each pair (relocalisation); "
+                   "without, `mri3d index` adds them later.")
 @click.option("--json", "as_json", is_flag=True, help="Print the report as JSON.")
 @reports_errors
-def ingest_kitti(drive_dir, db_path, gray, geoid_grid, height_datum, project, max_gap_s, as_json):
+def ingest_kitti(drive_dir, db_path, gray, geoid_grid, height_datum, project, max_gap_s, features, as_json):
     """Ingest a KITTI raw *_sync DRIVE_DIR (its date folder holds the calib files)."""
     from mri3d.ingest import ingest as run_ingest
     from mri3d.kitti_ingest import kitti_source
@@ -101,7 +104,8 @@ def ingest_kitti(drive_dir, db_path, gray, geoid_grid, height_datum, project, ma
 
     source = kitti_source(drive_dir, gray=gray, geoid_grid=geoid_grid, height_datum=height_datum)
     with open_store(db_path, create=True) as store:
-        report = run_ingest(store, source, project, Gates(max_gap_s=max_gap_s), progress=not as_json)
+        report = run_ingest(store, source, project, Gates(max_gap_s=max_gap_s), progress=not as_json,
+                            features=features)
     _print_report(report, as_json)
 
 
@@ -111,9 +115,12 @@ def ingest_kitti(drive_dir, db_path, gray, geoid_grid, height_datum, project, ma
 @click.option("--geoid-grid", type=click.Path(dir_okay=False), help="Geoid grid file (overrides the manifest's).")
 @click.option("--project", default="default", show_default=True)
 @click.option("--max-gap-s", default=1.0, show_default=True)
+@click.option("--features/--no-features", default=True, show_default=True,
+              help="Store SIFT features, landmarks and retrieval vectors with each pair (relocalisation); "
+                   "without, `mri3d index` adds them later.")
 @click.option("--json", "as_json", is_flag=True)
 @reports_errors
-def ingest_manifest(manifest_file, db_path, geoid_grid, project, max_gap_s, as_json):
+def ingest_manifest(manifest_file, db_path, geoid_grid, project, max_gap_s, features, as_json):
     """Ingest a drive or photo set described by an mri3d manifest (README "Manifest format")."""
     from mri3d.ingest import ingest as run_ingest
     from mri3d.manifest import load_manifest
@@ -121,7 +128,8 @@ def ingest_manifest(manifest_file, db_path, geoid_grid, project, max_gap_s, as_j
 
     source = load_manifest(manifest_file, geoid_grid)
     with open_store(db_path, create=True) as store:
-        report = run_ingest(store, source, project, Gates(max_gap_s=max_gap_s), progress=not as_json)
+        report = run_ingest(store, source, project, Gates(max_gap_s=max_gap_s), progress=not as_json,
+                            features=features)
     _print_report(report, as_json)
 
 

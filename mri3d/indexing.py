@@ -27,7 +27,7 @@ from db import landmarks as landmark_rows
 from db import records
 from db.store import Store
 from mri3d.features import MAX_FEATURES, MAX_SIDE_PX, extract
-from mri3d.landmarks import LandmarkSet, View, two_view_landmarks
+from mri3d.landmarks import LandmarkSet, TwoViewLandmarks, View, two_view_landmarks
 from mri3d.retrieval import VOCABULARY_NAME, vlad
 
 NEIGHBOURS = 4
@@ -58,11 +58,18 @@ def prepare_one(gray: np.ndarray, view: View) -> Prepared:
     return Prepared(kp, desc, vlad(desc), view)
 
 
-def prepare(images: dict[str, tuple[bytes, View]]) -> dict[str, Prepared]:
-    """{name: Prepared} for {name: (file bytes, view)}, the images in parallel."""
+def prepare(images: dict[str, tuple[bytes, View]], pair: tuple[str, str] | None = None) -> dict:
+    """{name: Prepared} for {name: (file bytes, view)}, the images in parallel; with ``pair`` (left, right
+    names) also the pair's stereo landmarks under the key "stereo" (no database access: before the
+    transaction)."""
     futures = {name: _pool.submit(lambda d, v: prepare_one(_gray(d), v), data, view)
                for name, (data, view) in images.items()}
-    return {name: f.result() for name, f in futures.items()}
+    out = {name: f.result() for name, f in futures.items()}
+    if pair is not None:
+        left, right = out[pair[0]], out[pair[1]]
+        out["stereo"] = two_view_landmarks(left.view, right.view, (left.keypoints, left.descriptors),
+                                           (right.keypoints, right.descriptors), MAX_SIDE_PX)
+    return out
 
 
 def _write_image(db: Database, image_id: int, p: Prepared) -> None:
@@ -70,12 +77,11 @@ def _write_image(db: Database, image_id: int, p: Prepared) -> None:
     landmark_rows.put_vector(db, image_id, VOCABULARY_NAME, p.vector)
 
 
-def write_pair(db: Database, left_id: int, right_id: int, left: Prepared, right: Prepared) -> int:
+def write_pair(db: Database, left_id: int, right_id: int, left: Prepared, right: Prepared,
+               found: TwoViewLandmarks) -> int:
     """Features, vectors and stereo landmarks of a freshly stored pair; the number of landmarks."""
     _write_image(db, left_id, left)
     _write_image(db, right_id, right)
-    found = two_view_landmarks(left.view, right.view, (left.keypoints, left.descriptors),
-                               (right.keypoints, right.descriptors), MAX_SIDE_PX)
     landmark_rows.put_landmarks(db, left_id, found.index_a, found.xyz_enu, found.covariance)
     landmark_rows.put_landmarks(db, right_id, found.index_b, found.xyz_enu, found.covariance)
     return len(found.xyz_enu)

@@ -209,7 +209,7 @@ class Ingestor:
                 if created and prepared is not None:
                     pair = db["pair"].get(pair_id)
                     indexing.write_pair(db, pair["left_image_id"], pair["right_image_id"],
-                                        prepared[rig.left], prepared[rig.right])
+                                        prepared[rig.left], prepared[rig.right], prepared["stereo"])
                 return created
             created_any = False
             for name, rec in records_by_camera.items():
@@ -225,8 +225,10 @@ class Ingestor:
         views = {name: (data, indexing.View(cams[name].camera.K, cams[name].camera.dist,
                                             poses[name].T_enu_from_cam, cams[name].camera.size_px))
                  for name, (data, _) in files.items()}
+        rig = self.source.rig
+        stereo = (rig.left, rig.right) if set(files) == {rig.left, rig.right} else None
         try:
-            return indexing.prepare(views)
+            return indexing.prepare(views, stereo)
         except ValueError as exc:
             raise SkipPair("unreadable_image", str(exc)) from exc
 

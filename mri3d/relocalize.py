@@ -6,7 +6,8 @@
    (R*Tree) are searched.
 3. Match the photo with the landmarks of each candidate (RootSIFT, ratio test, mutual check): every
    match is a 2D-3D correspondence with a stored landmark (:mod:`mri3d.indexing`).
-4. Spatial verification: PnP RANSAC per candidate. The candidate with most inliers fixes the place;
+4. Spatial verification: PnP RANSAC per candidate, in retrieval order, stopping after
+   ``EARLY_STOP_AFTER`` when the place is clear, else going on to ``MATCH_TOP``. The candidate with most inliers fixes the place;
    candidates whose own PnP centre agrees with it join; a candidate that verifies as well elsewhere
    (look-alike places) makes the answer a refusal, not a guess.
 5. PnP RANSAC on the joined correspondences, then the least-squares resection
@@ -14,11 +15,24 @@
    dropping the blunders data snooping flags. The focal length is estimated with the pose unless the
    caller gives the camera (the EXIF focal, when present, is the starting value instead of a search).
 
-Covariance (ENU, e n u theta_e theta_n theta_u): the resection's sigma0^2 (A'WA)^-1, which takes
-the independent noise of the photo's keypoints and of the landmarks as they show in the residuals,
-plus the error of the stored poses the landmarks hang from, common to all landmarks of one stored
-image or pair and propagated through the resection (``pose_covariance_from_points``). Both parts
-are returned under ``covariance_parts``.
+Covariance (ENU, e n u theta_e theta_n theta_u), the sum of three parts, each returned under
+``covariance_parts``:
+
+- ``photo_keypoints``: sigma^2 (A'A)^-1 of the resection, with sigma^2 the a-posteriori variance of the
+  residuals less what the landmarks' own covariances put into them (never below 0.3 px);
+- ``landmarks``: the landmarks' independent image-noise covariances propagated through the resection
+  (``pose_covariance_from_points``);
+- ``stored_poses``: the error of the stored poses the landmarks hang from, common to all landmarks of one
+  stored image or pair (a rigid shift and turn of that part of the map), propagated the same way.
+
+The total is OBSERVATION_INFLATION^2 (photo_keypoints + landmarks) + stored_poses. The factor 2 is
+empirical: on synthetic renders with exact stored poses the two observation parts alone gave a mean
+position NEES of 8 instead of 3 (errors of neighbouring keypoints are correlated, e.g. by the
+perspective change between views, and do not average out as independent noise would; the residuals do
+not show it either: a cluster-robust estimate from them was smaller still). bench/relocalize_eval.py
+checks the calibrated total on synthetic, Strecha and Karlsruhe queries.
+
+A given camera whose focal length the inliers contradict (by more than 3 % and 5 sigma) is refused.
 """
 
 from __future__ import annotations
@@ -29,7 +43,7 @@ import cv2
 import numpy as np
 
 from adjustment.errors import DegenerateGeometry, InvalidInput
-from adjustment.resection import pose_covariance_from_points, resect
+from adjustment.resection import pose_covariance_from_points, projected_point_variance, resect
 from db import features as feature_rows
 from db import landmarks as landmark_rows
 from db import records
@@ -43,9 +57,11 @@ from mri3d.rectification import undistorted_pixels
 from mri3d.resection import pose_report
 from mri3d.retrieval import index_for, vlad
 
-QUERY_MAX_SIDE_PX = 1600     # the photo's features are extracted at most this large
+QUERY_MAX_SIDE_PX = 1024     # the photo's features are extracted at most this large (SIFT is half the query time)
 QUERY_MAX_FEATURES = 4000    # and at most this many
-MATCH_TOP = 5                # retrieved stored poses (a pair counts once) whose landmarks are matched
+MATCH_TOP = 6                # most retrieved stored poses (a pair counts once) whose landmarks are matched
+EARLY_STOP_AFTER = 3         # ... and fewest, when the place is clear by then:
+STRONG_INLIERS = 3           # the best verified has this many times min_inliers, >= 2 agree, no rival elsewhere
 FOCAL_GUESS = 1.2            # focal length guess without EXIF, in units of the longer image side
 PNP_THRESHOLD_PX = 3.0       # RANSAC reprojection threshold, in feature pixels
 MIN_VERIFIED = 12            # PnP inliers for a candidate to count as verified
@@ -54,6 +70,9 @@ AMBIGUOUS_RATIO = 0.5        # a disagreeing candidate with this fraction of the
 MAX_RMS_PX = 3.0             # refuse a pose whose sigma0 exceeds this, in feature pixels
 MIN_SPREAD = 0.02            # refuse when the inliers' convex hull covers less of the photo than this
 PRIOR_RADIUS_M = 100.0       # search radius around an EXIF GNSS position (phone GNSS: 5-50 m)
+IMAGE_SIGMA_FLOOR_PX = 0.3   # smallest noise assumed for the photo's keypoints, feature pixels
+OBSERVATION_INFLATION = 2.0  # sigma factor on the two observation parts, calibrated on synthetic renders (below)
+FOCAL_MISMATCH = 0.03        # a given focal length off by more than this (and 5 sigma) is refused
 
 
 @dataclass
@@ -62,6 +81,7 @@ class Candidate:
     score: float                     # VLAD cosine
     query_index: np.ndarray          # (m,) photo keypoints
     xyz: np.ndarray                  # (m, 3) landmarks, ENU metres
+    cov: np.ndarray                  # (m, 3, 3) their image-noise covariances, m^2
     reference: object                # the stored pose the landmarks hang from (pair id or image id)
     inliers: int = 0
     centre: np.ndarray | None = None
@@ -115,10 +135,11 @@ def _candidate(store: Store, image_id: int, score: float, desc: np.ndarray, rati
     feats = feature_rows.get_features(store.db, image_id)
     if lms is None or feats is None or len(lms[0]) < 2:
         return None
-    idx, xyz, _ = lms
+    idx, xyz, cov = lms
     pairs = match(desc, feats[1][idx], ratio)
     pair = store.one("SELECT id FROM pair WHERE left_image_id = ? OR right_image_id = ?", [image_id, image_id])
-    return Candidate(image_id, score, pairs[:, 0], xyz[pairs[:, 1]], ("pair", pair["id"]) if pair else ("image", image_id))
+    return Candidate(image_id, score, pairs[:, 0], xyz[pairs[:, 1]], cov[pairs[:, 1]],
+                     ("pair", pair["id"]) if pair else ("image", image_id))
 
 
 def _one_per_pose(store: Store, hits: list[tuple[int, float]]) -> list[tuple[int, float]]:
@@ -162,11 +183,39 @@ def _focal_search(X, px, K, threshold) -> np.ndarray:
     return out
 
 
-def _verify(cands: list[Candidate], kp, K, dist, threshold) -> list[Candidate]:
-    for c in cands:
-        ok, inl, centre, _ = _pnp(c.xyz, kp[c.query_index], K, dist, threshold, 500)
-        c.inliers, c.centre = (len(inl), centre) if ok else (0, None)
-    return sorted([c for c in cands if c.inliers >= MIN_VERIFIED], key=lambda c: -c.inliers)
+def _verify_one(c: Candidate, kp, K, dist, threshold) -> None:
+    ok, inl, centre, _ = _pnp(c.xyz, kp[c.query_index], K, dist, threshold, 500)
+    c.inliers, c.centre = (len(inl), centre) if ok else (0, None)
+
+
+def _clear(cands: list[Candidate], min_inliers: int) -> bool:
+    """True when the candidates so far decide the place: a strong verified best and no rival elsewhere."""
+    verified = sorted([c for c in cands if c.inliers >= MIN_VERIFIED], key=lambda c: -c.inliers)
+    if len(cands) < EARLY_STOP_AFTER or not verified or verified[0].inliers < STRONG_INLIERS * min_inliers:
+        return False
+    near, far = _agreeing(verified)
+    return len(near) >= 2 and not far
+
+
+def _match_and_verify(store, hits, desc, kp, K, dist, camera_source, threshold, ratio, min_inliers, project_id):
+    """Candidates in retrieval order, each matched and verified by PnP, until the place is clear
+    (EARLY_STOP_AFTER at least) or MATCH_TOP are done; K (with a searched focal length when guessed)."""
+    cands, pending, focal_known = [], [], camera_source != "guess"
+    for image_id, score in _one_per_pose(store, hits):
+        c = _candidate(store, image_id, score, desc, ratio)
+        if c is None or load_camera(store, image_id).project_id != project_id:
+            continue
+        cands.append(c)
+        pending.append(c)
+        if not focal_known and len(c.xyz) >= min_inliers:
+            K, focal_known = _focal_search(c.xyz, kp[c.query_index], K, threshold), True
+        if focal_known:
+            for p in pending:
+                _verify_one(p, kp, K, dist, threshold)
+            pending = []
+            if _clear(cands, min_inliers):
+                break
+    return cands, K
 
 
 def _agreeing(verified: list[Candidate]) -> tuple[list[Candidate], list[Candidate]]:
@@ -195,11 +244,15 @@ def _stored_pose_factor(store: Store, refs: list, X: np.ndarray) -> np.ndarray:
         cam = load_camera(store, image_id)
         w, V = np.linalg.eigh(0.5 * (cam.covariance + cam.covariance.T))
         S = V * np.sqrt(np.clip(w, 0, None))
-        c = cam.T_enu_from_cam[:3, 3]
-        for j in [j for j, r in enumerate(refs) if r == key]:
-            d = X[j] - c
-            L = np.hstack([np.eye(3), -np.array([[0, -d[2], d[1]], [d[2], 0, -d[0]], [-d[1], d[0], 0]])])
-            F[3 * j:3 * j + 3, 6 * k:6 * k + 6] = L @ S
+        rows = np.array([j for j, r in enumerate(refs) if r == key])
+        d = X[rows] - cam.T_enu_from_cam[:3, 3]
+        L = np.zeros((len(rows), 3, 6))                 # dX_j = dc - [X_j - c]x dtheta
+        L[:, :, :3] = np.eye(3)
+        L[:, 0, 4], L[:, 0, 5], L[:, 1, 5] = d[:, 2], -d[:, 1], d[:, 0]
+        L[:, 1, 3], L[:, 2, 3], L[:, 2, 4] = -d[:, 2], d[:, 1], -d[:, 0]
+        block = np.einsum("nij,jk->nik", L, S)
+        for a in range(3):
+            F[3 * rows + a, 6 * k:6 * k + 6] = block[:, a, :]
     return F
 
 
@@ -234,20 +287,16 @@ def relocalize(store: Store, image_bytes, camera: dict | None = None, prior: dic
     hits = index_for(store).search(vlad(desc), retrieve, allowed)
     if not hits:
         raise GeometryError("no stored image has a retrieval vector (run `mri3d index`)", "photo")
-    cands = [c for c in (_candidate(store, i, s, desc, ratio) for i, s in _one_per_pose(store, hits)) if c is not None]
     project_id = load_camera(store, hits[0][0]).project_id
-    cands = [c for c in cands if load_camera(store, c.image_id).project_id == project_id]
-    matched = [{"image_id": c.image_id, "retrieval_score": round(c.score, 4), "matches": int(len(c.xyz))} for c in cands]
+    cands, K = _match_and_verify(store, hits, desc, kp, K, dist, camera_source, threshold, ratio, min_inliers,
+                                 project_id)
+    matched = [{"image_id": c.image_id, "retrieval_score": round(c.score, 4), "matches": int(len(c.xyz)),
+                "verified_inliers": int(c.inliers)} for c in cands]
     best_matches = max((len(c.xyz) for c in cands), default=0)
     if best_matches < min_inliers:
         raise GeometryError(f"too few matches: the best of {len(cands)} retrieved images shares {best_matches} "
                             f"landmarks with the photo, {min_inliers} needed", "photo")
-    if camera_source == "guess":
-        top = max(cands, key=lambda c: len(c.xyz))
-        K = _focal_search(top.xyz, kp[top.query_index], K, threshold)
-    verified = _verify(cands, kp, K, dist, threshold)
-    for m, c in zip(matched, cands):
-        m["verified_inliers"] = int(c.inliers)
+    verified = sorted([c for c in cands if c.inliers >= MIN_VERIFIED], key=lambda c: -c.inliers)
     if not verified:
         raise GeometryError(f"no retrieved image verifies geometrically (best {best_matches} matches, "
                             f"fewer than {MIN_VERIFIED} PnP inliers in each)", "photo")
@@ -263,20 +312,47 @@ def relocalize(store: Store, image_bytes, camera: dict | None = None, prior: dic
                                "prior": None if prior is None else {**prior, "source": prior_source}})
 
 
+def _covariance_parts(store, K, r, X, C_lm, refs, estimate_focal, qscale) -> dict:
+    """The pose covariance in three parts (see the module docstring), each (6, 6) ENU."""
+    T = r.T_world_from_cam
+    landmark_px2 = float(np.mean(projected_point_variance(K, T, X, C_lm)))
+    image_px2 = max((IMAGE_SIGMA_FLOOR_PX * qscale) ** 2, r.sigma0_px ** 2 - landmark_px2)
+    return {
+        "photo_keypoints": r.covariance * (image_px2 / r.sigma0_px ** 2),
+        "landmarks": pose_covariance_from_points(K, T, X, Sigma_X=C_lm, estimate_focal=estimate_focal),
+        "stored_poses": pose_covariance_from_points(K, T, X, estimate_focal=estimate_focal,
+                                                    factor=_stored_pose_factor(store, refs, X)),
+    }
+
+
+def _check_given_focal(K, uv, X, r, qscale) -> None:
+    """Refuse when the photo's inliers contradict the given focal length (a wrong K gives a confident wrong pose)."""
+    try:
+        free = resect(K, uv, X, sigma_px=qscale, T_init=r.T_world_from_cam, estimate_focal=True)
+    except (DegenerateGeometry, InvalidInput):
+        return
+    f, f_free = float(K[0, 0]), float(free.focal_px)
+    sigma_f = float(free.focal_sigma_px or 0.0)
+    if abs(f_free - f) > max(FOCAL_MISMATCH * f, 5.0 * sigma_f):
+        raise GeometryError(f"the given camera does not fit this photo: its focal length is {f:.1f} px, the "
+                            f"inliers say {f_free:.1f} +- {sigma_f:.1f} px", "camera")
+
+
 def _gather(near: list[Candidate], kp):
-    seen, q, X, refs = set(), [], [], []
+    seen, q, X, C, refs = set(), [], [], [], []
     for c in near:
-        for qi, x in zip(c.query_index, c.xyz):
+        for qi, x, cv in zip(c.query_index, c.xyz, c.cov):
             if int(qi) not in seen:
                 seen.add(int(qi))
                 q.append(int(qi))
                 X.append(x)
+                C.append(cv)
                 refs.append(c.reference)
-    return np.array(q), np.array(X), refs
+    return np.array(q), np.array(X), np.array(C), refs
 
 
 def _solve(store, near, kp, K, dist, camera_source, threshold, qscale, size, min_inliers, sigma_px, project_id, info):
-    q_idx, X, refs = _gather(near, kp)
+    q_idx, X, C_lm, refs = _gather(near, kp)
     px_raw = kp[q_idx].astype(float)
     estimate_focal = camera_source != "given"
     ok, inl, _, _ = _pnp(X, px_raw, K, dist, threshold, 2000)
@@ -321,15 +397,16 @@ def _solve(store, near, kp, K, dist, camera_source, threshold, qscale, size, min
     if r.sigma0_px > MAX_RMS_PX * qscale:
         raise GeometryError(f"reprojection rms {r.sigma0_px:.2f} px over {n_inl} inliers exceeds "
                             f"{MAX_RMS_PX * qscale:.2f} px ({figures})", "photo")
-    refs_used = [refs[j] for j in np.flatnonzero(used)]
-    F = _stored_pose_factor(store, refs_used, X[used])
-    cov_pose = pose_covariance_from_points(K, r.T_world_from_cam, X[used], sigma_px=1.0,
-                                           estimate_focal=estimate_focal, factor=F)
-    cov = r.covariance + cov_pose
+    if camera_source == "given":
+        _check_given_focal(K, uv[used], X[used], r, qscale)
+    parts = _covariance_parts(store, K, r, X[used], C_lm[used], [refs[j] for j in np.flatnonzero(used)],
+                              estimate_focal, qscale)
+    cov = OBSERVATION_INFLATION ** 2 * (parts["photo_keypoints"] + parts["landmarks"]) + parts["stored_poses"]
     frame = project_frame(store, project_id)
     return {
         **pose_report(frame, r.T_world_from_cam, cov), "project_id": int(project_id),
-        "covariance_parts": {"observations": r.covariance.tolist(), "stored_poses": cov_pose.tolist()},
+        "covariance_parts": {k: v.tolist() for k, v in parts.items()},
+        "covariance_model": f"{OBSERVATION_INFLATION:g}^2 (photo_keypoints + landmarks) + stored_poses",
         "dop": r.dop, "inliers": n_inl, "correspondences": int(len(q_idx)), "inlier_spread": spread,
         "reprojection_rms_px": float(r.sigma0_px), "variance_factor": float(r.sigma0),
         "focal_px": float(K[0, 0]), "focal_sigma_px": r.focal_sigma_px, "focal_estimated": estimate_focal,

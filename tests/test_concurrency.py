@@ -71,7 +71,8 @@ def start_synced(args: list[str], go: Path) -> subprocess.Popen:
 
 
 def ingest_args(manifest: Path, db: Path) -> list[str]:
-    return ["ingest", "manifest", str(manifest), "--db", str(db), "--json"]
+    # locking is what is tested here: without the SIFT work (tests/test_crash_safety.py ingests with it)
+    return ["ingest", "manifest", str(manifest), "--db", str(db), "--json", "--no-features"]
 
 
 def release_when_ready(go: Path, n: int, timeout: float = 60) -> None:

@@ -114,6 +114,13 @@ def check_consistent(db: Path, stereo: bool = True) -> dict:
                            AND id NOT IN (SELECT right_image_id FROM pair)""")
             assert not orphans, f"images without their pair: {[r[0] for r in orphans]}"
         assert q("SELECT drive_id, t_s FROM pair GROUP BY drive_id, t_s HAVING count(*) > 1") == []
+        # features, landmarks and retrieval vectors are written in the pair's transaction: all or none
+        # (when the ingest stores them at all: `--no-features` leaves every image without)
+        if q("SELECT name FROM sqlite_master WHERE type='table' AND name='retrieval'") and \
+                q("SELECT image_id FROM feature LIMIT 1"):
+            for table in ("feature", "landmark", "retrieval"):
+                missing = q(f"SELECT id FROM image WHERE id NOT IN (SELECT image_id FROM {table})")
+                assert not missing, f"images stored without their {table} row: {[r[0] for r in missing]}"
         # a drive row never exists without its trajectory (they are one transaction)
         assert q("""SELECT id FROM drive WHERE id NOT IN (SELECT drive_id FROM trajectory_sample)""") == []
         # every blob row's file is there, whole, under its own hash

@@ -42,11 +42,13 @@ def look(position, yaw_deg, pitch_deg) -> np.ndarray:
     return T
 
 
-def photo_set(tmp_path, camera: dict, images: list[tuple[str, np.ndarray]], origin=ORIGIN) -> Path:
+def photo_set(tmp_path, camera: dict, images: list[tuple[str, np.ndarray]], origin=ORIGIN,
+              sigma_position_m: float = 0.01, sigma_attitude_deg: float = 0.01) -> Path:
     m = {"format": "mri3d-manifest/1", "name": "photos", "origin": origin,
          "rig": {"name": "camera", "cameras": {"cam": {**camera, "T_imu_from_cam": np.eye(4).tolist()}}},
          "images": [{"camera": "cam", "path": str(p), "T_enu_from_cam": T.tolist(), "frame": Path(p).stem,
-                     "sigma_position_m": 0.01, "sigma_attitude_deg": 0.01} for p, T in images]}
+                     "sigma_position_m": sigma_position_m, "sigma_attitude_deg": sigma_attitude_deg}
+                    for p, T in images]}
     path = tmp_path / "manifest.json"
     path.write_text(json.dumps(m))
     return path
@@ -105,7 +107,7 @@ def test_relocalise_synthetic_view(synthetic):
     print(f"synthetic, known K: {d_pos * 100:.2f} cm, {d_rot:.4f} deg, {r['inliers']} inliers of "
           f"{r['correspondences']}, rms {r['reprojection_rms_px']:.3f} px, {dt:.2f} s, {r['matched_images']}")
     assert d_pos < 0.05 and d_rot < 0.2
-    assert r["inliers"] >= 20 and len(r["matched_images"]) == 5  # MATCH_TOP of the six stored views
+    assert r["inliers"] >= 20 and 3 <= len(r["matched_images"]) <= 6  # stops early when the place is clear
     assert set(r["position"]) == {"lat_deg", "lon_deg", "h_m", "ecef_m", "enu_m"}
     assert np.all(np.isfinite(r["covariance"]["matrix"]))
 
@@ -210,3 +212,90 @@ def test_relocalise_over_http_and_cli(synthetic, tmp_path):
                                        "--camera", str(tmp_path / "camera.json"), "--json"])
     assert result.exit_code == 0, result.output
     assert json.loads(result.output)["inliers"] >= 20
+
+
+def test_look_alike_places_are_refused_and_a_prior_resolves_them(synthetic, tmp_path):
+    """The same six views stored again 200 m east (a look-alike place: identical images, other poses). The
+    retrieval finds both places, both verify: the answer is a refusal, not a guess. A GNSS prior at the true
+    place (R*Tree) searches only there and gives the right pose."""
+    from mri3d.geodesy import LocalFrame
+
+    store, T_true, png = synthetic
+    rows = [store.one("SELECT source_path FROM image WHERE id = ?", [i])["source_path"] for i in range(1, 7)]
+    stored = [look([2.0 * k, -1.0 + 0.4 * k, 0.0], 35.0 - 4 * k, -12.0) for k in range(6)]
+    images = [(p, T) for p, T in zip(rows, stored)]
+    for p, T in zip(rows, stored):
+        T2 = T.copy()
+        T2[:3, 3] += [200.0, 0.0, 0.0]
+        copy = tmp_path / f"copy_{Path(p).name}"
+        copy.write_bytes(Path(p).read_bytes())
+        images.append((copy, T2))
+    camera = {"K": K_SYN.tolist(), "size_px": list(SIZE), "dist": [0, 0, 0, 0, 0]}
+    with Store(tmp_path / "twins.sqlite") as twins:
+        assert ingest(twins, load_manifest(photo_set(tmp_path, camera, images))).stored == 12
+        with pytest.raises(GeometryError, match="ambiguous"):
+            relocalize(twins, png, camera={"K": K_SYN.tolist()})
+        lat, lon, _ = LocalFrame(ORIGIN["lat_deg"], ORIGIN["lon_deg"], ORIGIN["h_m"]).geodetic_from_enu(T_true[:3, 3][None])[0]
+        r = relocalize(twins, png, camera={"K": K_SYN.tolist()}, prior={"lat_deg": lat, "lon_deg": lon, "radius_m": 50})
+        assert np.linalg.norm(np.array(r["position"]["enu_m"]) - T_true[:3, 3]) < 0.05
+        assert all(m["image_id"] <= 6 for m in r["matched_images"]) and r["prior"]["source"] == "given"
+        with pytest.raises(GeometryError, match="no stored image within"):
+            relocalize(twins, png, camera={"K": K_SYN.tolist()}, prior={"lat_deg": lat + 0.1, "lon_deg": lon})
+        with pytest.raises(InputError):
+            relocalize(twins, png, prior={"lat_deg": 95.0, "lon_deg": lon})
+
+
+def test_index_brings_an_old_database_to_what_ingest_stores(synthetic, tmp_path):
+    """Ingest without features (an older database), then `mri3d index`: the same features, landmarks and
+    vectors as ingest computes (same images, same code path), and the photo relocalises the same."""
+    from db import landmarks as landmark_rows
+    from mri3d.indexing import index_images
+
+    store, T_true, png = synthetic
+    rows = [store.one("SELECT source_path FROM image WHERE id = ?", [i])["source_path"] for i in range(1, 7)]
+    stored = [look([2.0 * k, -1.0 + 0.4 * k, 0.0], 35.0 - 4 * k, -12.0) for k in range(6)]
+    camera = {"K": K_SYN.tolist(), "size_px": list(SIZE), "dist": [0, 0, 0, 0, 0]}
+    with Store(tmp_path / "old.sqlite") as old:
+        ingest(old, load_manifest(photo_set(tmp_path, camera, list(zip(rows, stored)))), features=False)
+        assert old.one("SELECT count(*) AS n FROM feature")["n"] == 0
+        with pytest.raises(GeometryError, match="retrieval vector"):
+            relocalize(old, png, camera={"K": K_SYN.tolist()})
+        done = index_images(old)
+        assert done == {"features": 6, "landmarks": 6, "vectors": 6}
+        assert index_images(old) == {"features": 0, "landmarks": 0, "vectors": 0}
+        for i in range(1, 7):
+            a, b = feature_rows.get_features(old.db, i), feature_rows.get_features(store.db, i)
+            assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
+            la, lb = landmark_rows.get_landmarks(old.db, i), landmark_rows.get_landmarks(store.db, i)
+            assert len(la[0]) > 100 and abs(len(la[0]) - len(lb[0])) <= 0.2 * len(lb[0])
+        r = relocalize(old, png, camera={"K": K_SYN.tolist()})
+        assert np.linalg.norm(np.array(r["position"]["enu_m"]) - T_true[:3, 3]) < 0.05
+
+
+def test_stored_pose_error_moves_a_photo_taken_from_the_stored_camera_by_exactly_that_error(synthetic):
+    """Landmarks hanging from one stored pose with covariance S: a rigid shift and turn of them moves a camera
+    at that pose by the same shift and turn, so the propagated stored-pose part equals S (by hand:
+    dX_j = dc - [X_j - c]x dtheta, and the resection inverts it exactly for a camera at c)."""
+    from adjustment.resection import pose_covariance_from_points
+    from mri3d.measure import load_camera
+    from mri3d.relocalize import _stored_pose_factor
+
+    store, _, _ = synthetic
+    cam = load_camera(store, 1)
+    S = np.diag([0.3, 0.2, 0.5, 1e-4, 2e-4, 3e-4]) ** 2
+    S[0, 4] = S[4, 0] = 0.5 * 0.3 * 2e-4
+    with store.write() as db:
+        db.execute("UPDATE pose SET covariance = ? WHERE image_id = 1", [json.dumps(S.tolist())])
+    try:
+        rng = np.random.default_rng(5)
+        T = load_camera(store, 1).T_enu_from_cam
+        X = T[:3, 3] + (rng.uniform([-4, -3, 5], [4, 3, 25], (60, 3)) @ T[:3, :3].T)
+        F = _stored_pose_factor(store, [("image", 1)] * 60, X)
+        d = X[7] - T[:3, 3]
+        L = np.hstack([np.eye(3), -np.array([[0, -d[2], d[1]], [d[2], 0, -d[0]], [-d[1], d[0], 0]])])
+        assert np.allclose((F @ F.T)[21:24, 21:24], L @ S @ L.T, atol=1e-15)
+        out = pose_covariance_from_points(cam.K, T, X, factor=F)
+        assert np.allclose(out, S, rtol=1e-6, atol=1e-15)
+    finally:
+        with store.write() as db:
+            db.execute("UPDATE pose SET covariance = ? WHERE image_id = 1", [json.dumps(cam.covariance.tolist())])
