@@ -162,10 +162,10 @@ def touch_files(files: list[Path], store: Store | None = None) -> float:
     return time.perf_counter() - t0
 
 
-def timed_ingest(manifest: Path, db: Path, n_expected: int) -> float:
+def timed_ingest(manifest: Path, db: Path, n_expected: int, features: bool = True) -> float:
     t0 = time.perf_counter()
     with Store(db) as store:
-        report = ingest(store, load_manifest(manifest))
+        report = ingest(store, load_manifest(manifest), features=features)
     elapsed = time.perf_counter() - t0
     if report.stored != n_expected:
         raise SystemExit(f"ingest of {manifest} stored {report.stored} of {n_expected}: {report.summary()}")
@@ -187,19 +187,21 @@ def bench_dataset(name: str, manifest: Path, work: Path, repeat: int, source: st
     log(f"{name}: {n_pairs} pairs, {first.shape[1]}x{first.shape[0]}"
         f"{'x' + str(first.shape[2]) if first.ndim == 3 else ' gray'}, {sum(sizes) / 2**20:.1f} MiB of PNG")
     touch_files(files)  # warm the page cache, so every measurement below starts alike
-    ingest_s, baseline_s, files_s = [], [], []
+    ingest_s, baseline_s, files_s, plain_s = [], [], [], []
     for r in range(repeat):
         baseline_s.append(touch_files(files))
         with Store(work / f"{name}-files-{r}.sqlite") as store:
             files_s.append(touch_files(files, store))
+        plain_s.append(timed_ingest(manifest, work / f"{name}-plain-{r}.sqlite", n_pairs, features=False))
         ingest_s.append(timed_ingest(manifest, work / f"{name}-{r}.sqlite", n_pairs))
         log(f"  rep {r + 1}/{repeat}: ingest {ingest_s[-1]:.3f} s ({n_pairs / ingest_s[-1]:.1f} pairs/s), "
+            f"without features {plain_s[-1]:.3f} s ({n_pairs / plain_s[-1]:.1f} pairs/s), "
             f"files only {files_s[-1]:.3f} s, baseline {baseline_s[-1]:.3f} s")
         for p in work.glob(f"{name}-*"):  # fresh database and image folder next time
             shutil.rmtree(p) if p.is_dir() else p.unlink()
     cli_s = cli_run(manifest, work / f"{name}-cli.sqlite")
     log(f"  CLI end to end: {cli_s:.3f} s")
-    med_i, med_b, med_f = (statistics.median(v) for v in (ingest_s, baseline_s, files_s))
+    med_i, med_b, med_f, med_p = (statistics.median(v) for v in (ingest_s, baseline_s, files_s, plain_s))
     return {
         "source": source,
         "pairs": n_pairs,
@@ -212,6 +214,10 @@ def bench_dataset(name: str, manifest: Path, work: Path, repeat: int, source: st
         "files_only_s": {"median": med_f, "runs": files_s,
                          "what": "baseline + Store.put_file (write, fsync, rename, dir fsync) of every file"},
         "pairs_per_s": n_pairs / med_i,
+        "without_features_s": {"median": med_p, "runs": plain_s,
+                               "what": "ingest(features=False): the pair and its poses only (issue 2's target)"},
+        "pairs_per_s_without_features": n_pairs / med_p,
+        "feature_cost_ms_per_pair": 1e3 * (med_i - med_p) / n_pairs,
         "baseline_pairs_per_s": n_pairs / med_b,
         "ratio_ingest_to_baseline": med_i / med_b,
         "db_cost_beyond_baseline_ms_per_pair": 1e3 * (med_i - med_b) / n_pairs,
@@ -279,7 +285,7 @@ def main(argv=None) -> int:
                                                   "synthetic, bench/ingest.py"),
             "karlsruhe_real": bench_dataset("karlsruhe_real", kar, work, args.repeat, kar_source),
         }
-        pps = results["kitti_size_synthetic"]["pairs_per_s"]
+        pps = results["kitti_size_synthetic"]["pairs_per_s_without_features"]
         out = {
             "benchmark": "mri3d ingest throughput",
             "when": datetime.now(timezone.utc).isoformat(timespec="seconds"),
@@ -287,7 +293,9 @@ def main(argv=None) -> int:
             "method": ("in-process load_manifest + ingest into a fresh SQLite database per repetition; "
                        "median of the repetitions; baseline = read + cv2.imdecode + sha256 of the same files "
                        "in the same run; files_only adds Store.put_file of every file (no SQL)"),
-            "target": {"pairs_per_s_min": TARGET_PAIRS_PER_S, "applies_to": "kitti_size_synthetic (1242x375 colour)",
+            "target": {"pairs_per_s_min": TARGET_PAIRS_PER_S,
+                       "applies_to": "kitti_size_synthetic (1242x375 colour), before feature extraction "
+                                     "(ingest --no-features); with features SIFT and matching dominate",
                        "measured_pairs_per_s": pps, "met": pps >= TARGET_PAIRS_PER_S},
             "datasets": results,
         }
@@ -295,7 +303,7 @@ def main(argv=None) -> int:
         print(text)
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(text + "\n")
-        log(f"wrote {args.out}; {pps:.1f} pairs/s for 1242x375 colour pairs "
+        log(f"wrote {args.out}; {pps:.1f} pairs/s for 1242x375 colour pairs without features "
             f"(target >= {TARGET_PAIRS_PER_S:g}: {'met' if pps >= TARGET_PAIRS_PER_S else 'NOT met'})")
     finally:
         if args.keep:

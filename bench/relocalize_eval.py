@@ -175,10 +175,18 @@ def karlsruhe(work: Path) -> tuple[list[dict], str]:
     return rows, source
 
 
+def _rigid(T) -> list:
+    """The JSON's rotation (8 digits) projected back onto SO(3), as the manifest requires."""
+    T = np.array(T, float)
+    U, _, Vt = np.linalg.svd(T[:3, :3])
+    T[:3, :3] = U @ Vt
+    return T
+
+
 def lund(work: Path) -> list[dict]:
     ref = json.loads((ROOT / "bench" / "results" / "lund_reference.json").read_text())
     folder = SHARED / "opensfm_berlin_lund" / "data" / "lund" / "images"
-    shots = [s for s in ref["images"] if s["registered"]]
+    shots = [{**s, "T_enu_from_cam": _rigid(s["T_enu_from_cam"])} for s in ref["images"] if s["registered"]]
     camera = {**ref["camera"]}
     rows = []
     for k, q in enumerate(shots):
@@ -186,10 +194,10 @@ def lund(work: Path) -> list[dict]:
             continue
         sub = work / q["name"]
         sub.mkdir()
-        images = [(folder / s["name"], np.array(s["T_enu_from_cam"])) for s in shots if s["name"] != q["name"]]
+        images = [(folder / s["name"], s["T_enu_from_cam"]) for s in shots if s["name"] != q["name"]]
         with Store(sub / "db.sqlite") as store:
             ingest(store, load_manifest(photo_set(sub, camera, images, ref["origin"])))
-            rows.append(attempt(store, (folder / q["name"]).read_bytes(), np.array(q["T_enu_from_cam"]),
+            rows.append(attempt(store, (folder / q["name"]).read_bytes(), q["T_enu_from_cam"],
                                 f"lund {q['name']}"))
     return rows
 
@@ -239,6 +247,8 @@ def main() -> None:
                 rows["lund"] = lund(work / name)
             else:
                 notes.append(f"{name}: skipped (no data)")
+    previous = json.loads(Path(args.out).read_text()) if Path(args.out).exists() else {}
+    rows = {**previous.get("queries", {}), **rows}     # a run of some sections keeps the others' results
     result = {"machine": {"platform": platform.platform(), "python": platform.python_version(),
                           "cpus": __import__("os").cpu_count()},
               "seconds_total": time.perf_counter() - t0, "notes": notes,

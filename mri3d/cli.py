@@ -299,7 +299,10 @@ def serve(db_path, host, port, threads):
 
     from api.app import create_app
 
-    open_store(db_path).close()  # create and migrate before the first request
+    with open_store(db_path) as store:  # create and migrate before the first request
+        from mri3d.retrieval import index_for
+
+        index_for(store)  # build the relocalisation index now, not in the first query (4 s at 10,000 images)
     click.echo(f"mri3d: serving {db_path} on http://{host}:{port}/api/v1/ (OpenAPI: /api/v1/openapi.json)")
     waitress.serve(create_app({"DB_PATH": db_path}), host=host, port=port, threads=threads)
 

@@ -17,7 +17,7 @@ import numpy as np
 
 
 MAX_SIDE_PX = 1600
-MAX_FEATURES = 8000
+MAX_FEATURES = 4000
 
 
 def extract(gray_image: np.ndarray, max_side_px: int = MAX_SIDE_PX,

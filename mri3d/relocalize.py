@@ -25,7 +25,10 @@ Covariance (ENU, e n u theta_e theta_n theta_u), the sum of three parts, each re
 - ``stored_poses``: the error of the stored poses the landmarks hang from, common to all landmarks of one
   stored image or pair (a rigid shift and turn of that part of the map), propagated the same way.
 
-The total is OBSERVATION_INFLATION^2 (photo_keypoints + landmarks) + stored_poses. The factor 2 is
+Without a given camera a fourth part, ``principal_point``, propagates the principal point assumed at
+the image centre with a sigma of 1 % of the longer side (Strecha's is 16 px, 0.5 %, off centre).
+
+The total is OBSERVATION_INFLATION^2 (photo_keypoints + landmarks) + stored_poses (+ principal_point). The factor 2 is
 empirical: on synthetic renders with exact stored poses the two observation parts alone gave a mean
 position NEES of 8 instead of 3 (errors of neighbouring keypoints are correlated, e.g. by the
 perspective change between views, and do not average out as independent noise would; the residuals do
@@ -43,7 +46,8 @@ import cv2
 import numpy as np
 
 from adjustment.errors import DegenerateGeometry, InvalidInput
-from adjustment.resection import pose_covariance_from_points, projected_point_variance, resect
+from adjustment.resection import (pose_covariance_from_points, pose_covariance_from_principal_point,
+                                  projected_point_variance, resect)
 from db import features as feature_rows
 from db import landmarks as landmark_rows
 from db import records
@@ -71,6 +75,7 @@ MAX_RMS_PX = 3.0             # refuse a pose whose sigma0 exceeds this, in featu
 MIN_SPREAD = 0.02            # refuse when the inliers' convex hull covers less of the photo than this
 PRIOR_RADIUS_M = 100.0       # search radius around an EXIF GNSS position (phone GNSS: 5-50 m)
 IMAGE_SIGMA_FLOOR_PX = 0.3   # smallest noise assumed for the photo's keypoints, feature pixels
+PRINCIPAL_POINT_SIGMA = 0.01  # of the longer side: where an uncalibrated photo's principal point may be
 OBSERVATION_INFLATION = 2.0  # sigma factor on the two observation parts, calibrated on synthetic renders (below)
 FOCAL_MISMATCH = 0.03        # a given focal length off by more than this (and 5 sigma) is refused
 
@@ -306,7 +311,8 @@ def relocalize(store: Store, image_bytes, camera: dict | None = None, prior: dic
         d = float(np.linalg.norm(rival[0].centre - verified[0].centre))
         raise GeometryError(f"ambiguous: image {verified[0].image_id} ({verified[0].inliers} inliers) and image "
                             f"{rival[0].image_id} ({rival[0].inliers} inliers) place the photo {d:.1f} m apart "
-                            "(look-alike places)", "photo")
+                            "(look-alike places" + (", or the given camera is wrong)" if camera_source == "given"
+                                                    else ")"), "photo")
     return _solve(store, near, kp, K, dist, camera_source, threshold, qscale, (w, h), min_inliers, sigma_px,
                   project_id, {"matched_images": matched, "keypoints": int(len(kp)), "camera_source": camera_source,
                                "prior": None if prior is None else {**prior, "source": prior_source}})
@@ -401,12 +407,17 @@ def _solve(store, near, kp, K, dist, camera_source, threshold, qscale, size, min
         _check_given_focal(K, uv[used], X[used], r, qscale)
     parts = _covariance_parts(store, K, r, X[used], C_lm[used], [refs[j] for j in np.flatnonzero(used)],
                               estimate_focal, qscale)
-    cov = OBSERVATION_INFLATION ** 2 * (parts["photo_keypoints"] + parts["landmarks"]) + parts["stored_poses"]
+    if camera_source != "given":   # the principal point of an uncalibrated photo is assumed at the centre
+        parts["principal_point"] = pose_covariance_from_principal_point(
+            K, r.T_world_from_cam, X[used], PRINCIPAL_POINT_SIGMA * max(size), estimate_focal)
+    cov = OBSERVATION_INFLATION ** 2 * (parts["photo_keypoints"] + parts["landmarks"]) + parts["stored_poses"] \
+        + parts.get("principal_point", 0.0)
     frame = project_frame(store, project_id)
     return {
         **pose_report(frame, r.T_world_from_cam, cov), "project_id": int(project_id),
         "covariance_parts": {k: v.tolist() for k, v in parts.items()},
-        "covariance_model": f"{OBSERVATION_INFLATION:g}^2 (photo_keypoints + landmarks) + stored_poses",
+        "covariance_model": f"{OBSERVATION_INFLATION:g}^2 (photo_keypoints + landmarks) + stored_poses"
+                            + (" + principal_point" if "principal_point" in parts else ""),
         "dop": r.dop, "inliers": n_inl, "correspondences": int(len(q_idx)), "inlier_spread": spread,
         "reprojection_rms_px": float(r.sigma0_px), "variance_factor": float(r.sigma0),
         "focal_px": float(K[0, 0]), "focal_sigma_px": r.focal_sigma_px, "focal_estimated": estimate_focal,

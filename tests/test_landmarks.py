@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from adjustment.intersection import intersect, intersect_two_views
-from adjustment.resection import pose_covariance_from_points, resect
+from adjustment.resection import pose_covariance_from_points, pose_covariance_from_principal_point, resect
 from mri3d.features import extract
 from mri3d.landmarks import View, epipolar_distance_px, two_view_landmarks
 from tests.synthetic.scene import build_scene
@@ -118,3 +118,24 @@ def test_epipolar_filter_rejects_a_wrong_pose(stereo_views):
     uv_l = np.array([[300.0, 200.0]])
     d = epipolar_distance_px(left, right, uv_l, uv_l + [[-40.0, 3.0]])
     assert d[0] == pytest.approx(3.0, abs=1e-6)
+
+
+def test_an_uncertain_principal_point_reaches_the_pose_as_predicted():
+    """Monte Carlo: the photo's true principal point off the assumed one by N(0, 8 px) per axis, exact
+    pixels otherwise; the resected pose (with the assumed K, focal estimated) scatters as predicted."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(1)
+    K2 = np.array([[900.0, 0, 640], [0, 900.0, 480], [0, 0, 1]])
+    T = np.eye(4)
+    X = rng.uniform([-5, -4, 8], [5, 4, 30], (40, 3))
+    P = pose_covariance_from_principal_point(K2, T, X, 8.0, estimate_focal=True)
+    samples = []
+    for _ in range(600):
+        uv = _project(K2, T, X) + rng.normal(0, 8.0, 2)
+        r = resect(K2, uv, X, T_init=T, estimate_focal=True)
+        samples.append(np.r_[r.T_world_from_cam[:3, 3], Rotation.from_matrix(r.T_world_from_cam[:3, :3]).as_rotvec()])
+    sd, predicted = np.std(np.array(samples), axis=0, ddof=1), np.sqrt(np.diag(P))
+    big = predicted > 1e-3 * predicted.max()        # a principal point shift hardly turns the camera about its axis
+    assert np.all(np.abs(sd[big] / predicted[big] - 1) < 0.1), sd / predicted
+    assert np.all(sd[~big] < 1e-2 * predicted.max())

@@ -206,12 +206,28 @@ def test_relocalise_over_http_and_cli(synthetic, tmp_path):
     assert big.status_code == 413
     missing = client.post("/api/v1/relocalize", data={}, content_type="multipart/form-data")
     assert missing.status_code == 400 and missing.get_json()["field"] == "photo"
+    far = client.post("/api/v1/relocalize", data={"photo": (io.BytesIO(png), "q.png"), "camera": camera,
+                                                  "prior": json.dumps({"lat_deg": 10.0, "lon_deg": 10.0})},
+                      content_type="multipart/form-data")
+    assert far.status_code == 422 and far.get_json()["field"] == "prior"
+    broken = client.post("/api/v1/relocalize", data={"photo": (io.BytesIO(png), "q.png"), "prior": "{lat"},
+                         content_type="multipart/form-data")
+    assert broken.status_code == 400 and broken.get_json()["field"] == "prior"
+    for factor in (1.06, 1.3):   # a given focal length 6 % or 30 % off: refused, not a confident wrong pose
+        wrong_k = json.dumps({"K": (K_SYN @ np.diag([factor, factor, 1.0])).tolist()})
+        wrong = client.post("/api/v1/relocalize", data={"photo": (io.BytesIO(png), "q.png"), "camera": wrong_k},
+                            content_type="multipart/form-data")
+        assert wrong.status_code == 422, wrong.get_json()
+        assert "camera" in wrong.get_json()["detail"], wrong.get_json()
     (tmp_path / "q.png").write_bytes(png)
     (tmp_path / "camera.json").write_text(camera)
     result = CliRunner().invoke(main, ["relocalize", str(tmp_path / "q.png"), "--db", str(store.path),
                                        "--camera", str(tmp_path / "camera.json"), "--json"])
     assert result.exit_code == 0, result.output
     assert json.loads(result.output)["inliers"] >= 20
+    result = CliRunner().invoke(main, ["relocalize", str(tmp_path / "q.png"), "--db", str(store.path),
+                                       "--near", "10", "10", "50"])
+    assert result.exit_code != 0 and "no stored image within 50 m" in result.output
 
 
 def test_look_alike_places_are_refused_and_a_prior_resolves_them(synthetic, tmp_path):
@@ -299,3 +315,31 @@ def test_stored_pose_error_moves_a_photo_taken_from_the_stored_camera_by_exactly
     finally:
         with store.write() as db:
             db.execute("UPDATE pose SET covariance = ? WHERE image_id = 1", [json.dumps(cam.covariance.tolist())])
+
+
+def test_exif_focal_and_gnss_are_used_when_no_camera_is_given(synthetic):
+    """A JPEG of the new view carrying EXIF: FocalLengthIn35mmFilm 26 (diagonal rule: 26 / 43.267 * 1000 px =
+    601 px, the truth being 600) and the GNSS position of the true place; the answer says it used both."""
+    import io
+
+    from PIL import Image
+
+    from mri3d.geodesy import LocalFrame
+
+    store, T_true, png = synthetic
+    lat, lon, h = LocalFrame(ORIGIN["lat_deg"], ORIGIN["lon_deg"], ORIGIN["h_m"]).geodetic_from_enu(T_true[:3, 3][None])[0]
+    img = Image.open(io.BytesIO(png))
+    exif = Image.Exif()
+    exif.get_ifd(0x8769)[41989] = 26
+    dms = lambda x: (int(x), int(x * 60) % 60, round((x * 3600) % 60, 4))  # noqa: E731
+    exif.get_ifd(0x8825).update({1: "N", 2: dms(lat), 3: "E", 4: dms(lon), 6: 150.0})
+    buf = io.BytesIO()
+    img.save(buf, "JPEG", quality=95, exif=exif)
+    r = relocalize(store, buf.getvalue())
+    assert r["camera_source"] == "exif" and r["prior"]["source"] == "exif"
+    assert abs(r["prior"]["lat_deg"] - lat) < 1e-6 and abs(r["prior"]["lon_deg"] - lon) < 1e-6
+    assert r["focal_px"] == pytest.approx(600.0, rel=0.01)
+    assert np.linalg.norm(np.array(r["position"]["enu_m"]) - T_true[:3, 3]) < 0.05
+    assert "principal_point" in r["covariance_parts"]
+    no_exif = relocalize(store, buf.getvalue(), use_exif=False)
+    assert no_exif["camera_source"] == "guess" and no_exif["prior"] is None
