@@ -29,9 +29,12 @@ test: $(BIN)/mri3d
 	$(BIN)/python -m pytest -q
 
 bench: $(BIN)/mri3d
+	$(BIN)/python -m pip install --quiet -e '.[test,bench]'
 	$(BIN)/python bench/ingest.py
 	$(BIN)/python bench/measure.py
 	$(BIN)/python bench/terrain.py
+	$(BIN)/python bench/relocalize.py
+	$(BIN)/python bench/relocalize_eval.py
 
 clean:
 	rm -rf demo $(VENV) .pytest_cache .hypothesis

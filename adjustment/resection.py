@@ -415,3 +415,22 @@ def projected_point_variance(K, T_world_from_cam, X_world, Sigma_X) -> np.ndarra
     Aj = -_design(K, R, c, X, uv, z, False)[:, :3].reshape(X.shape[0], 2, 3)
     return np.einsum("nij,njk,nik->n", Aj, np.asarray(Sigma_X, float), Aj) / 2.0
 
+
+
+def pose_covariance_from_principal_point(K, T_world_from_cam, X_world, sigma_pp_px, estimate_focal=False):
+    """(6, 6) covariance a resected pose inherits from an uncertain principal point (an uncalibrated
+    photo's is assumed at the image centre): a shift (dcx, dcy) moves every projection by the same
+    (dcx, dcy), so dp = -(A'A)^-1 A' B dpp with B the (2n, 2) stack of identities, and the added
+    covariance is sigma_pp^2 G G' (sigma_pp in pixels, the same for both axes)."""
+    K = _intrinsics(K)
+    T = _pose(T_world_from_cam, "T_world_from_cam")
+    X = _points(X_world)
+    n = X.shape[0]
+    R, c = T[:3, :3], T[:3, 3]
+    uv, z = _project(K, R, c, X)
+    _require_in_front(z, "X_world")
+    A = _design(K, R, c, X, uv, z, estimate_focal)
+    B = np.tile(np.eye(2), (n, 1))
+    G = np.linalg.solve(A.T @ A, A.T @ B)
+    out = float(sigma_pp_px) ** 2 * (G @ G.T)
+    return (0.5 * (out + out.T))[:6, :6]

@@ -60,8 +60,7 @@ def outcome(r: dict | None, T_true: np.ndarray, seconds: float, label: str, erro
         return {"query": label, "refused": True, "reason": error, "seconds": seconds}
     e = np.array(r["position"]["enu_m"]) - T_true[:3, 3]
     C = np.array(r["covariance"]["matrix"])[:3, :3]
-    parts = {k: np.array(v)[:3, :3] for k, v in r["covariance_parts"].items()}
-    C_obs = parts["photo_keypoints"] + parts["landmarks"]
+    C_obs = C - np.array(r["covariance_parts"]["stored_poses"])[:3, :3]   # the reported total less that part
     out = {"query": label, "refused": False, "position_error_m": float(np.linalg.norm(e)),
            "rotation_error_deg": rotation_error_deg(r["R_enu_from_cam"], T_true[:3, :3]),
            "predicted_sigma_m": float(np.sqrt(np.trace(C))), "nees_position": float(e @ np.linalg.solve(C, e)),

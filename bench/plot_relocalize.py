@@ -1,0 +1,44 @@
+"""Draw bench/results/relocalize.json: query time against the database size, with COLMAP's time per photo.
+
+    python bench/plot_relocalize.py [--json bench/results/relocalize.json] [--out docs/relocalize_latency.png]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--json", default=str(ROOT / "bench" / "results" / "relocalize.json"))
+    ap.add_argument("--out", default=str(ROOT / "docs" / "relocalize_latency.png"))
+    args = ap.parse_args()
+    r = json.loads(Path(args.json).read_text())
+    n = [s["images"] for s in r["sizes"]]
+    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    ax.semilogx(n, [s["query_s_p50"] for s in r["sizes"]], "o-", label="mri3d p50")
+    ax.semilogx(n, [s["query_s_p99"] for s in r["sizes"]], "s--", label="mri3d p99")
+    ax.semilogx(n, [s["first_query_s"] for s in r["sizes"]], "x:", label="mri3d first query (builds the index)")
+    colmap = (r.get("colmap") or {}).get("summary") or {}
+    if colmap.get("seconds_median"):
+        ax.axhline(colmap["seconds_median"], color="k", lw=0.8, label="COLMAP per photo (true-place views only)")
+    ax.axhline(0.4, color="r", lw=0.6, ls="-.", label="target p50 at 1,000 (0.4 s)")
+    ax.set_xlabel("stored images")
+    ax.set_ylabel("seconds per 1280x960 photo (2 cores)")
+    ax.set_title("Relocalisation latency against the database size")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(args.out, dpi=110)
+
+
+if __name__ == "__main__":
+    main()
