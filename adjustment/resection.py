@@ -355,6 +355,17 @@ def _sigma(sigma_px, n):
     return s
 
 
+def _design_at(K, T_world_from_cam, X_world, estimate_focal) -> np.ndarray:
+    """The design matrix A (2n, 6 or 7) of the resection at a given pose (inputs checked)."""
+    K = _intrinsics(K)
+    T = _pose(T_world_from_cam, "T_world_from_cam")
+    X = _points(X_world)
+    R, c = T[:3, :3], T[:3, 3]
+    uv, z = _project(K, R, c, X)
+    _require_in_front(z, "X_world")
+    return _design(K, R, c, X, uv, z, estimate_focal)
+
+
 def pose_covariance_from_points(K, T_world_from_cam, X_world, Sigma_X=None, sigma_px=1.0, estimate_focal=False,
                                 factor=None):
     """(6, 6) covariance (c_e, c_n, c_u, theta_e, theta_n, theta_u) that a resected pose inherits
@@ -370,14 +381,8 @@ def pose_covariance_from_points(K, T_world_from_cam, X_world, Sigma_X=None, sigm
     sigma_px : the weights' image noise, pixels (scalar or (n,)); only ratios matter for G.
     With ``estimate_focal`` the focal length is a seventh parameter and the pose block is returned.
     """
-    K = _intrinsics(K)
-    T = _pose(T_world_from_cam, "T_world_from_cam")
-    X = _points(X_world)
-    n = X.shape[0]
-    R, c = T[:3, :3], T[:3, 3]
-    uv, z = _project(K, R, c, X)
-    _require_in_front(z, "X_world")
-    A = _design(K, R, c, X, uv, z, estimate_focal)
+    A = _design_at(K, T_world_from_cam, X_world, estimate_focal)
+    n = A.shape[0] // 2
     w = np.repeat(1.0 / _sigma(sigma_px, n) ** 2, 2)
     N = A.T @ (A * w[:, None])
     Aj = -A[:, :3].reshape(n, 2, 3)                     # d uv_j / d X_j (the centre column is its negative)
@@ -406,13 +411,8 @@ def pose_covariance_from_points(K, T_world_from_cam, X_world, Sigma_X=None, sigm
 def projected_point_variance(K, T_world_from_cam, X_world, Sigma_X) -> np.ndarray:
     """(n,) variance per image coordinate, px^2, that the points' own covariances (n, 3, 3) give
     their projections: trace(B_j Sigma_j B_j') / 2 with B_j = d uv_j / d X_j."""
-    K = _intrinsics(K)
-    T = _pose(T_world_from_cam, "T_world_from_cam")
-    X = _points(X_world)
-    R, c = T[:3, :3], T[:3, 3]
-    uv, z = _project(K, R, c, X)
-    _require_in_front(z, "X_world")
-    Aj = -_design(K, R, c, X, uv, z, False)[:, :3].reshape(X.shape[0], 2, 3)
+    A = _design_at(K, T_world_from_cam, X_world, False)
+    Aj = -A[:, :3].reshape(A.shape[0] // 2, 2, 3)
     return np.einsum("nij,njk,nik->n", Aj, np.asarray(Sigma_X, float), Aj) / 2.0
 
 
@@ -422,14 +422,8 @@ def pose_covariance_from_principal_point(K, T_world_from_cam, X_world, sigma_pp_
     photo's is assumed at the image centre): a shift (dcx, dcy) moves every projection by the same
     (dcx, dcy), so dp = -(A'A)^-1 A' B dpp with B the (2n, 2) stack of identities, and the added
     covariance is sigma_pp^2 G G' (sigma_pp in pixels, the same for both axes)."""
-    K = _intrinsics(K)
-    T = _pose(T_world_from_cam, "T_world_from_cam")
-    X = _points(X_world)
-    n = X.shape[0]
-    R, c = T[:3, :3], T[:3, 3]
-    uv, z = _project(K, R, c, X)
-    _require_in_front(z, "X_world")
-    A = _design(K, R, c, X, uv, z, estimate_focal)
+    A = _design_at(K, T_world_from_cam, X_world, estimate_focal)
+    n = A.shape[0] // 2
     B = np.tile(np.eye(2), (n, 1))
     G = np.linalg.solve(A.T @ A, A.T @ B)
     out = float(sigma_pp_px) ** 2 * (G @ G.T)
