@@ -8,6 +8,8 @@ from sqlite_utils import Database
 
 from db.store import DatabaseError, dumps, now_iso
 
+SQLITE_MAX_INTEGER = 2**63 - 1  # a larger id cannot be bound as an SQLite INTEGER (OverflowError)
+
 
 class ConflictError(DatabaseError):
     """A record exists under the same name with different content."""
@@ -193,7 +195,7 @@ def get_project(db: Database, project_id: int) -> dict | None:
 def find_drive(db: Database, name_or_id: str) -> dict | None:
     """The drive with this name, else (for a number) with this id."""
     rows = list(db["drive"].rows_where("name = ?", [name_or_id]))
-    if not rows and name_or_id.isdigit():
+    if not rows and name_or_id.isascii() and name_or_id.isdigit() and int(name_or_id) <= SQLITE_MAX_INTEGER:
         rows = list(db["drive"].rows_where("id = ?", [int(name_or_id)]))
     return rows[0] if rows else None
 

@@ -226,3 +226,11 @@ def test_random_raw_query_strings_never_give_a_server_error(client, raw):
     assert response.status_code in (200, 400, 404), response.get_data(as_text=True)
     if response.status_code != 200:
         assert_problem(response, response.status_code)
+
+
+def test_a_drive_number_beyond_sqlite_integers_is_not_found(client):
+    """Found by the fuzz test above: drive=2**63 raised OverflowError binding it to SQLite (a 500)."""
+    r = client.get("/api/v1/pairs?drive=9223372036854775808")
+    assert r.status_code == 404 and r.headers["Content-Type"] == "application/problem+json"
+    superscript = client.get("/api/v1/pairs", query_string={"drive": "\u00b2"})   # '²'.isdigit() is True, int() fails
+    assert superscript.status_code == 404
