@@ -58,3 +58,9 @@ def relocalize_command(photo, db_path, camera_file, near, no_exif, as_json):
                f"{out['inliers']} inliers, reprojection RMS {out['reprojection_rms_px']:.2f} px")
     click.echo("  enu " + "  ".join(f"{v:.3f}" for v in p["enu_m"]) + " m   sigma "
                + " ".join(f"{v:.3f}" for v in out["sigma"]["enu_m"]) + " m")
+    a = out["attitude_deg"]
+    click.echo(f"  roll {a['roll']:.3f}  pitch {a['pitch']:.3f}  yaw {a['yaw']:.3f} deg   sigma "
+               + " ".join(f"{v:.3f}" for v in out["sigma"]["attitude_deg"]) + " deg")
+    click.echo(f"  focal {out['focal_px']:.1f} px ({out['camera_source']}{', estimated' if out['focal_estimated'] else ''})"
+               f"   from {len(out['agreeing_images'])} agreeing stored images "
+               + ", ".join(str(i) for i in out["agreeing_images"]))
