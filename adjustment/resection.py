@@ -34,7 +34,7 @@ import cv2
 import numpy as np
 
 from .errors import DegenerateGeometry, InvalidInput
-from .intersection import _array, _skew, _sym
+from .intersection import _array, _sigma, _skew, _sym
 from .intersection import _require_in_front as _require_point_in_front
 
 _EPS = np.finfo(float).eps
@@ -345,14 +345,6 @@ def _pose(T, field):
         raise InvalidInput(field, "bad_value", "must be a rigid transform: a rotation "
                                                f"(R'R - I max error {err:.3g}) and last row (0, 0, 0, 1)")
     return T
-
-
-def _sigma(sigma_px, n):
-    s = np.asarray(sigma_px, dtype=float)
-    s = _array(np.full(n, float(s)) if s.ndim == 0 else s, "sigma_px", (n,))
-    if np.any(s <= 0):
-        raise InvalidInput("sigma_px", "bad_value", f"must be > 0 pixels, got {s.min():g}")
-    return s
 
 
 def _design_at(K, T_world_from_cam, X_world, estimate_focal) -> np.ndarray:

@@ -4,12 +4,10 @@ from __future__ import annotations
 
 import json
 
-import cv2
-import numpy as np
 from apiflask import APIBlueprint
 from flask import request
 
-from mri3d.errors import InputError, UnsupportedMediaError
+from mri3d.errors import InputError
 
 bp = APIBlueprint("relocalize", __name__, url_prefix="/api/v1", tag="relocalize")
 
@@ -42,10 +40,7 @@ def relocalize_photo():
     if upload is None:
         raise InputError("a multipart file part named 'photo' is required", "photo")
     camera, prior = _json_part("camera"), _json_part("prior")
-    data = upload.read()
-    if not data or cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) is None:
-        raise UnsupportedMediaError("is not a JPEG or PNG image that can be decoded", "photo")
-    return relocalize(get_store(), data, camera=camera, prior=prior)
+    return relocalize(get_store(), upload.read(), camera=camera, prior=prior)  # not an image: 415 from there
 
 
 def _json_part(name: str):

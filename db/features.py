@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 from sqlite_utils import Database
 
+from db.landmarks import images_missing
 from db.store import DatabaseError
 
 _KP = np.dtype("<f4")
@@ -32,15 +33,9 @@ def get_features(db: Database, image_id: int) -> tuple[np.ndarray, np.ndarray] |
     return kp, desc
 
 
-def images_with_features(db: Database) -> list[int]:
-    return [r["image_id"] for r in db.query("SELECT image_id FROM feature ORDER BY image_id")]
-
-
 def images_without_features(db: Database) -> list[int]:
     """Ids of the stored images that have no feature row yet, ascending."""
-    return [r["id"] for r in db.query(
-        "SELECT image.id FROM image LEFT JOIN feature ON feature.image_id = image.id "
-        "WHERE feature.image_id IS NULL ORDER BY image.id")]
+    return images_missing(db, "feature")
 
 
 def images_with_features_among(db: Database, image_ids) -> list[int]:

@@ -16,7 +16,7 @@ from pyproj import Geod
 from db import records
 from db.store import Store
 from mri3d.errors import InputError, NotFoundError, StorageError
-from mri3d.geodesy import LocalFrame, check_geodetic, crs_from_geodetic
+from mri3d.geodesy import LocalFrame, check_geodetic, crs_from_geodetic, near_box
 from mri3d.ingest import SUFFIXES
 from mri3d.rotations import opk_from_R_enu_from_cam, rpy_from_R_nav_from_imu
 
@@ -155,21 +155,6 @@ class PairQuery:
             raise InputError("must not be negative", "offset")
 
 
-def _near_box(lat: float, lon: float, radius_m: float) -> tuple[float, float, float, float]:
-    """A (min_lat, min_lon, max_lat, max_lon) box that surely holds the circle (1 % margin).
-
-    Where the circle reaches a pole or crosses the antimeridian, the box spans
-    all longitudes: slower, never wrong. The exact distance filters afterwards.
-    """
-    dlat = np.degrees(radius_m * 1.01 / 6_356_752.0)
-    if abs(lat) + dlat >= 89.9:
-        return max(lat - dlat, -90.0), -180.0, min(lat + dlat, 90.0), 180.0
-    dlon = np.degrees(radius_m * 1.01 / (6_378_137.0 * np.cos(np.radians(abs(lat) + dlat))))
-    if lon - dlon < -180.0 or lon + dlon > 180.0:
-        return lat - dlat, -180.0, lat + dlat, 180.0
-    return lat - dlat, lon - dlon, lat + dlat, lon + dlon
-
-
 def _spatial_rows(store: Store, q: PairQuery, lookup) -> list[dict]:
     """Rows of ``lookup(db, drive_id, box)`` filtered exactly by the query's box and circle."""
     drive_id = None
@@ -182,7 +167,7 @@ def _spatial_rows(store: Store, q: PairQuery, lookup) -> list[dict]:
     if q.bbox is not None:
         box = (q.bbox[1], q.bbox[0], q.bbox[3], q.bbox[2])
     if q.near is not None:
-        box = _near_box(q.near[0], q.near[1], q.radius_m)
+        box = near_box(q.near[0], q.near[1], q.radius_m)
     rows = lookup(store.db, drive_id, box)  # the R*Tree holds 32-bit floats: filter exactly below
     if q.bbox is not None:
         rows = [r for r in rows if q.bbox[1] <= r["lat_deg"] <= q.bbox[3] and q.bbox[0] <= r["lon_deg"] <= q.bbox[2]]

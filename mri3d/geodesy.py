@@ -159,3 +159,19 @@ def geodetic_from_crs(crs: str, xyz: np.ndarray) -> np.ndarray:
     except ProjError as exc:
         raise InputError(f"cannot transform from {crs}: {exc}", "crs") from exc
     return np.column_stack([lat, lon, h])
+
+
+def near_box(lat: float, lon: float, radius_m: float) -> tuple[float, float, float, float]:
+    """A (min_lat, min_lon, max_lat, max_lon) box in degrees that surely holds the circle of ``radius_m``
+    metres around (lat, lon) (1 % margin), for an R*Tree look-up.
+
+    Where the circle reaches a pole or crosses the antimeridian, the box spans
+    all longitudes: slower, never wrong. The exact distance filters afterwards.
+    """
+    dlat = np.degrees(radius_m * 1.01 / 6_356_752.0)
+    if abs(lat) + dlat >= 89.9:
+        return max(lat - dlat, -90.0), -180.0, min(lat + dlat, 90.0), 180.0
+    dlon = np.degrees(radius_m * 1.01 / (6_378_137.0 * np.cos(np.radians(abs(lat) + dlat))))
+    if lon - dlon < -180.0 or lon + dlon > 180.0:
+        return lat - dlat, -180.0, lat + dlat, 180.0
+    return lat - dlat, lon - dlon, lat + dlat, lon + dlon

@@ -27,6 +27,7 @@ from db import landmarks as landmark_rows
 from db import records
 from db.store import Store
 from mri3d.features import MAX_FEATURES, MAX_SIDE_PX, extract
+from mri3d.geodesy import near_box
 from mri3d.landmarks import LandmarkSet, TwoViewLandmarks, View, two_view_landmarks
 from mri3d.retrieval import VOCABULARY_NAME, vlad
 
@@ -92,11 +93,11 @@ def _view_of(row: dict) -> View:
                 (row["width_px"], row["height_px"]))
 
 
-def neighbours(db: Database, image_id: int, view: View, project_id: int) -> list[int]:
-    """Up to NEIGHBOURS stored posed images with features near ``view`` (see the module docstring)."""
+def neighbours(db: Database, image_id: int, view: View, project_id: int) -> list[tuple[int, dict]]:
+    """(id, image record) of up to NEIGHBOURS stored posed images with features near ``view`` (see the module
+    docstring), nearest first."""
     row = records.get_image(db, image_id)
-    dlat, dlon = NEIGHBOUR_RADIUS_M / 111_000.0, NEIGHBOUR_RADIUS_M / (111_000.0 * max(0.05, np.cos(np.radians(row["lat_deg"]))))
-    box = (row["lat_deg"] - dlat, row["lon_deg"] - dlon, row["lat_deg"] + dlat, row["lon_deg"] + dlon)
+    box = near_box(row["lat_deg"], row["lon_deg"], NEIGHBOUR_RADIUS_M)
     c, axis = view.T_enu_from_cam[:3, 3], view.T_enu_from_cam[:3, 2]
     found = []
     for cand in records.image_ids(db, bbox=box):
@@ -105,13 +106,13 @@ def neighbours(db: Database, image_id: int, view: View, project_id: int) -> list
         other = records.get_image(db, cand["id"])
         if other is None or other["project_id"] != project_id:
             continue
-        T = np.array(other["T_enu_from_cam"])
-        d = float(np.linalg.norm(T[:3, 3] - c))
-        angle = np.degrees(np.arccos(np.clip(T[:3, 2] @ axis, -1, 1)))
+        T_enu_from_other = np.array(other["T_enu_from_cam"])
+        d = float(np.linalg.norm(T_enu_from_other[:3, 3] - c))
+        angle = np.degrees(np.arccos(np.clip(T_enu_from_other[:3, 2] @ axis, -1, 1)))
         if d <= NEIGHBOUR_RADIUS_M and angle <= NEIGHBOUR_ANGLE_DEG and d > 1e-6:
-            found.append((d, cand["id"]))
-    with_features = set(feature_rows.images_with_features_among(db, [i for _, i in found]))
-    return [i for _, i in sorted(found) if i in with_features][:NEIGHBOURS]
+            found.append((d, cand["id"], other))
+    with_features = set(feature_rows.images_with_features_among(db, [i for _, i, _ in found]))
+    return [(i, other) for _, i, other in sorted(found, key=lambda f: (f[0], f[1])) if i in with_features][:NEIGHBOURS]
 
 
 def write_single(db: Database, image_id: int, p: Prepared, project_id: int) -> int:
@@ -124,10 +125,9 @@ def link_neighbours(db: Database, image_id: int, view: View, feats, project_id: 
     lm = LandmarkSet()
     lm.load(image_id, landmark_rows.get_landmarks(db, image_id))
     touched = [image_id]
-    for other in neighbours(db, image_id, view, project_id):
+    for other, other_row in neighbours(db, image_id, view, project_id):
         lm.load(other, landmark_rows.get_landmarks(db, other))
-        found = two_view_landmarks(view, _view_of(records.get_image(db, other)), feats,
-                                   feature_rows.get_features(db, other), MAX_SIDE_PX)
+        found = two_view_landmarks(view, _view_of(other_row), feats, feature_rows.get_features(db, other), MAX_SIDE_PX)
         lm.add_pairing(image_id, other, found)
         touched.append(other)
     for i in touched:
@@ -146,34 +146,42 @@ def index_images(store: Store, progress: bool = False) -> dict:
     for image_id in tqdm(ids, desc="index", unit="image", disable=not progress):
         row = records.get_image(db, image_id)
         view = _view_of(row)
-        feats = feature_rows.get_features(db, image_id)
+        feats, vector = feature_rows.get_features(db, image_id), None
         with store.write() as w:
             if feats is None:
-                with open(store.blob_path(row["blob_sha256"], _suffix(row)), "rb") as fh:
-                    p = prepare_one(_gray(fh.read()), view)
+                p = _prepare_stored(store, row)
                 feature_rows.put_features(w, image_id, p.keypoints, p.descriptors, MAX_SIDE_PX)
-                feats, done["features"] = (p.keypoints, p.descriptors), done["features"] + 1
+                feats, vector, done["features"] = (p.keypoints, p.descriptors), p.vector, done["features"] + 1
             if image_id in todo_vec:
-                landmark_rows.put_vector(w, image_id, VOCABULARY_NAME, vlad(feats[1]))
+                landmark_rows.put_vector(w, image_id, VOCABULARY_NAME, vlad(feats[1]) if vector is None else vector)
                 done["vectors"] += 1
             if image_id in todo and landmark_rows.get_landmarks(w, image_id) is None:
                 done["landmarks"] += 1
                 partner = _pair_partner(w, image_id)
                 if partner is None:
                     link_neighbours(w, image_id, view, feats, row["project_id"])
-                    continue
-                other = feature_rows.get_features(w, partner)
-                if other is None:
-                    prow = records.get_image(w, partner)
-                    with open(store.blob_path(prow["blob_sha256"], _suffix(prow)), "rb") as fh:
-                        q = prepare_one(_gray(fh.read()), _view_of(prow))
-                    feature_rows.put_features(w, partner, q.keypoints, q.descriptors, MAX_SIDE_PX)
-                    landmark_rows.put_vector(w, partner, VOCABULARY_NAME, q.vector)
-                    other = (q.keypoints, q.descriptors)
-                found = two_view_landmarks(view, _view_of(records.get_image(w, partner)), feats, other, MAX_SIDE_PX)
-                landmark_rows.put_landmarks(w, image_id, found.index_a, found.xyz_enu, found.covariance)
-                landmark_rows.put_landmarks(w, partner, found.index_b, found.xyz_enu, found.covariance)
+                else:
+                    _link_partner(store, w, image_id, view, feats, partner)
     return done
+
+
+def _prepare_stored(store: Store, row: dict) -> Prepared:
+    """Features and vector of a stored image, read from the image store."""
+    with open(store.blob_path(row["blob_sha256"], _suffix(row)), "rb") as fh:
+        return prepare_one(_gray(fh.read()), _view_of(row))
+
+
+def _link_partner(store: Store, db: Database, image_id: int, view: View, feats, partner: int) -> None:
+    """Stereo landmarks of an image with its pair partner (whose features are added when missing)."""
+    partner_row = records.get_image(db, partner)
+    other = feature_rows.get_features(db, partner)
+    if other is None:
+        q = _prepare_stored(store, partner_row)
+        _write_image(db, partner, q)
+        other = (q.keypoints, q.descriptors)
+    found = two_view_landmarks(view, _view_of(partner_row), feats, other, MAX_SIDE_PX)
+    landmark_rows.put_landmarks(db, image_id, found.index_a, found.xyz_enu, found.covariance)
+    landmark_rows.put_landmarks(db, partner, found.index_b, found.xyz_enu, found.covariance)
 
 
 def _pair_partner(db: Database, image_id: int) -> int | None:

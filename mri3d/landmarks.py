@@ -27,6 +27,7 @@ import numpy as np
 
 from adjustment.intersection import intersect_two_views
 from mri3d.features import match
+from mri3d.rotations import skew
 from mri3d.rectification import undistorted_pixels
 
 EPIPOLAR_PX = 2.0        # largest symmetric epipolar distance of a match, feature pixels
@@ -63,11 +64,12 @@ def feature_scale(size_px, max_side_px: int) -> float:
 
 def epipolar_distance_px(view_a: View, view_b: View, uv_a: np.ndarray, uv_b: np.ndarray) -> np.ndarray:
     """(n,) larger of the two distances (pixels) of undistorted matches to each other's epipolar line."""
-    Ta, Tb = np.asarray(view_a.T_enu_from_cam, float), np.asarray(view_b.T_enu_from_cam, float)
-    R = Tb[:3, :3].T @ Ta[:3, :3]                   # R_b_from_a
-    t = Tb[:3, :3].T @ (Ta[:3, 3] - Tb[:3, 3])      # centre of a in b
-    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
-    F = np.linalg.inv(np.asarray(view_b.K, float)).T @ tx @ R @ np.linalg.inv(np.asarray(view_a.K, float))
+    T_enu_from_a = np.asarray(view_a.T_enu_from_cam, float)
+    T_enu_from_b = np.asarray(view_b.T_enu_from_cam, float)
+    R_b_from_a = T_enu_from_b[:3, :3].T @ T_enu_from_a[:3, :3]
+    t_b_from_a = T_enu_from_b[:3, :3].T @ (T_enu_from_a[:3, 3] - T_enu_from_b[:3, 3])   # centre of a in b, metres
+    tx = skew(t_b_from_a)
+    F = np.linalg.inv(np.asarray(view_b.K, float)).T @ tx @ R_b_from_a @ np.linalg.inv(np.asarray(view_a.K, float))
     ha = np.column_stack([uv_a, np.ones(len(uv_a))])
     hb = np.column_stack([uv_b, np.ones(len(uv_b))])
     lb, la = ha @ F.T, hb @ F                        # lines in b and in a

@@ -53,9 +53,10 @@ from db import landmarks as landmark_rows
 from db import records
 from db.store import Store
 from mri3d.catalog import project_frame
-from mri3d.errors import GeometryError, InputError
+from mri3d.errors import GeometryError, InputError, UnsupportedMediaError
 from mri3d.exif import camera_from_exif, read_exif
 from mri3d.features import extract, match
+from mri3d.geodesy import near_box
 from mri3d.measure import load_camera
 from mri3d.rectification import undistorted_pixels
 from mri3d.resection import pose_report
@@ -88,8 +89,8 @@ class Candidate:
     xyz: np.ndarray                  # (m, 3) landmarks, ENU metres
     cov: np.ndarray                  # (m, 3, 3) their image-noise covariances, m^2
     reference: object                # the stored pose the landmarks hang from (pair id or image id)
-    inliers: int = 0
-    centre: np.ndarray | None = None
+    inliers: int = 0                 # PnP RANSAC inliers of this candidate alone
+    centre: np.ndarray | None = None  # its PnP camera centre, ENU metres
 
 
 def _decode(image_bytes) -> np.ndarray:
@@ -99,8 +100,16 @@ def _decode(image_bytes) -> np.ndarray:
         raise InputError("must be the bytes of an image file", "photo") from exc
     img = cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE) if buf.size else None
     if img is None:
-        raise InputError("is not an image OpenCV can decode (JPEG, PNG, TIFF, ...)", "photo")
+        raise UnsupportedMediaError("is not an image OpenCV can decode (JPEG, PNG, TIFF, ...)", "photo")
     return img
+
+
+def _exif(image_bytes: bytes):
+    """The photo's EXIF, or None when Pillow cannot read a file OpenCV could decode."""
+    try:
+        return read_exif(image_bytes)
+    except InputError:
+        return None
 
 
 def _query_camera(camera, exif, size) -> tuple[np.ndarray, np.ndarray, str]:
@@ -130,32 +139,34 @@ def _prior_ids(store: Store, prior: dict) -> list[int]:
         raise InputError("needs lat_deg, lon_deg and optionally radius_m", "prior") from exc
     if not (-90 <= lat <= 90 and -180 <= lon <= 180 and 0 < radius < 1e6):
         raise InputError("lat_deg in [-90, 90], lon_deg in [-180, 180], 0 < radius_m < 1e6", "prior")
-    dlat = radius / 111_000.0
-    dlon = radius / (111_000.0 * max(0.01, np.cos(np.radians(lat))))
-    return [r["id"] for r in records.image_ids(store.db, bbox=(lat - dlat, lon - dlon, lat + dlat, lon + dlon))]
+    return [r["id"] for r in records.image_ids(store.db, bbox=near_box(lat, lon, radius))]
 
 
-def _candidate(store: Store, image_id: int, score: float, desc: np.ndarray, ratio: float) -> Candidate | None:
-    lms = landmark_rows.get_landmarks(store.db, image_id)
-    feats = feature_rows.get_features(store.db, image_id)
+def _candidate(store: Store, cam, score: float, desc: np.ndarray, ratio: float) -> Candidate | None:
+    """The photo's matches with the landmarks of one stored image (``cam``: its StoredCamera)."""
+    lms = landmark_rows.get_landmarks(store.db, cam.image_id)
+    feats = feature_rows.get_features(store.db, cam.image_id)
     if lms is None or feats is None or len(lms[0]) < 2:
         return None
     idx, xyz, cov = lms
     pairs = match(desc, feats[1][idx], ratio)
-    pair = store.one("SELECT id FROM pair WHERE left_image_id = ? OR right_image_id = ?", [image_id, image_id])
-    return Candidate(image_id, score, pairs[:, 0], xyz[pairs[:, 1]], cov[pairs[:, 1]],
-                     ("pair", pair["id"]) if pair else ("image", image_id))
+    return Candidate(cam.image_id, score, pairs[:, 0], xyz[pairs[:, 1]], cov[pairs[:, 1]], _reference(cam))
 
 
-def _one_per_pose(store: Store, hits: list[tuple[int, float]]) -> list[tuple[int, float]]:
-    """The first MATCH_TOP hits, one image per stereo pair (both images hold the same landmarks)."""
+def _reference(cam) -> tuple[str, int]:
+    """The stored pose a stored image's landmarks hang from: its pair's, else its own."""
+    return ("pair", cam.pair_id) if cam.pair_id is not None else ("image", cam.image_id)
+
+
+def _one_per_pose(store: Store, hits: list[tuple[int, float]]) -> list[tuple[object, float]]:
+    """(StoredCamera, score) of the first MATCH_TOP hits, one image per stereo pair (both hold the same
+    landmarks)."""
     out, seen = [], set()
     for image_id, score in hits:
-        pair = store.one("SELECT id FROM pair WHERE left_image_id = ? OR right_image_id = ?", [image_id, image_id])
-        key = ("pair", pair["id"]) if pair else ("image", image_id)
-        if key not in seen:
-            seen.add(key)
-            out.append((image_id, score))
+        cam = load_camera(store, image_id)
+        if _reference(cam) not in seen:
+            seen.add(_reference(cam))
+            out.append((cam, score))
     return out[:MATCH_TOP]
 
 
@@ -168,8 +179,8 @@ def _pnp(X, px, K, dist, threshold, iterations=1000):
                                              confidence=0.9999, flags=cv2.SOLVEPNP_EPNP)
     if not ok or inl is None:
         return False, None, None, None
-    R_cw = cv2.Rodrigues(rvec)[0]
-    return True, inl.ravel(), centre - R_cw.T @ tvec.ravel(), R_cw
+    R_cam_from_enu = cv2.Rodrigues(rvec)[0]
+    return True, inl.ravel(), centre - R_cam_from_enu.T @ tvec.ravel(), R_cam_from_enu
 
 
 def _focal_search(X, px, K, threshold) -> np.ndarray:
@@ -206,9 +217,11 @@ def _match_and_verify(store, hits, desc, kp, K, dist, camera_source, threshold, 
     """Candidates in retrieval order, each matched and verified by PnP, until the place is clear
     (EARLY_STOP_AFTER at least) or MATCH_TOP are done; K (with a searched focal length when guessed)."""
     cands, pending, focal_known = [], [], camera_source != "guess"
-    for image_id, score in _one_per_pose(store, hits):
-        c = _candidate(store, image_id, score, desc, ratio)
-        if c is None or load_camera(store, image_id).project_id != project_id:
+    for cam, score in _one_per_pose(store, hits):
+        if cam.project_id != project_id:
+            continue
+        c = _candidate(store, cam, score, desc, ratio)
+        if c is None:
             continue
         cands.append(c)
         pending.append(c)
@@ -275,7 +288,7 @@ def relocalize(store: Store, image_bytes, camera: dict | None = None, prior: dic
         raise InputError("must be an integer >= 1", "retrieve")
     gray = _decode(image_bytes)
     h, w = gray.shape[:2]
-    exif = read_exif(bytes(image_bytes)) if use_exif else None
+    exif = _exif(bytes(image_bytes)) if use_exif else None
     K, dist, camera_source = _query_camera(camera, exif, (w, h))
     prior_source = "given" if prior is not None else None
     if prior is None and exif is not None and exif.has_gnss():
@@ -320,13 +333,13 @@ def relocalize(store: Store, image_bytes, camera: dict | None = None, prior: dic
 
 def _covariance_parts(store, K, r, X, C_lm, refs, estimate_focal, qscale) -> dict:
     """The pose covariance in three parts (see the module docstring), each (6, 6) ENU."""
-    T = r.T_world_from_cam
-    landmark_px2 = float(np.mean(projected_point_variance(K, T, X, C_lm)))
+    T_enu_from_cam = r.T_world_from_cam
+    landmark_px2 = float(np.mean(projected_point_variance(K, T_enu_from_cam, X, C_lm)))
     image_px2 = max((IMAGE_SIGMA_FLOOR_PX * qscale) ** 2, r.sigma0_px ** 2 - landmark_px2)
     return {
         "photo_keypoints": r.covariance * (image_px2 / r.sigma0_px ** 2),
-        "landmarks": pose_covariance_from_points(K, T, X, Sigma_X=C_lm, estimate_focal=estimate_focal),
-        "stored_poses": pose_covariance_from_points(K, T, X, estimate_focal=estimate_focal,
+        "landmarks": pose_covariance_from_points(K, T_enu_from_cam, X, Sigma_X=C_lm, estimate_focal=estimate_focal),
+        "stored_poses": pose_covariance_from_points(K, T_enu_from_cam, X, estimate_focal=estimate_focal,
                                                     factor=_stored_pose_factor(store, refs, X)),
     }
 
@@ -369,12 +382,13 @@ def _solve(store, near, kp, K, dist, camera_source, threshold, qscale, size, min
     uv = undistorted_pixels(px_raw, K, dist)
     sel = np.zeros(len(q_idx), bool)
     sel[inl] = True
-    T0, r = None, None
+    T_enu_from_cam_start, r = None, None
     for _ in range(6):
         if sel.sum() < min_inliers:
             break
         try:
-            r = resect(K, uv[sel], X[sel], sigma_px=sigma_px * qscale, T_init=T0, estimate_focal=estimate_focal)
+            r = resect(K, uv[sel], X[sel], sigma_px=sigma_px * qscale, T_init=T_enu_from_cam_start,
+                       estimate_focal=estimate_focal)
         except (DegenerateGeometry, InvalidInput) as exc:
             raise GeometryError(f"the resection failed ({exc}): {int(sel.sum())} inliers, {figures}", "photo") from exc
         used = sel.copy()
@@ -383,13 +397,14 @@ def _solve(store, near, kp, K, dist, camera_source, threshold, qscale, size, min
             K = K.copy()
             K[:2, :2] *= scale
             uv = undistorted_pixels(px_raw, K, dist)
-        T = r.T_world_from_cam
-        R_cw = T[:3, :3].T
-        proj, _ = cv2.projectPoints(X, cv2.Rodrigues(R_cw)[0], -R_cw @ T[:3, 3], K, dist)
+        T_enu_from_cam = r.T_world_from_cam
+        R_cam_from_enu = T_enu_from_cam[:3, :3].T
+        proj, _ = cv2.projectPoints(X, cv2.Rodrigues(R_cam_from_enu)[0], -R_cam_from_enu @ T_enu_from_cam[:3, 3],
+                                    K, dist)
         err = np.linalg.norm(proj.reshape(-1, 2) - px_raw, axis=1)
-        new = (err < threshold) & ((X - T[:3, 3]) @ T[:3, 2] > 0)
+        new = (err < threshold) & ((X - T_enu_from_cam[:3, 3]) @ T_enu_from_cam[:3, 2] > 0)
         new[np.flatnonzero(used)[list(r.blunders)]] = False
-        T0 = T
+        T_enu_from_cam_start = T_enu_from_cam
         if np.array_equal(new, used):
             break
         sel = new
