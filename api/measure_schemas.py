@@ -76,7 +76,11 @@ class MeasuredPosition(Schema):
     ecef_m = fields.List(fields.Float())
     enu_m = fields.List(fields.Float())
     crs = fields.String()
-    crs_xyz = fields.List(fields.Float())
+    crs_xyz = fields.List(fields.Float(), metadata={
+        "description": "The point in `crs`; z is that CRS's own height (above its vertical datum, through the "
+                       "geoid grid, for a compound CRS; ellipsoidal for a 2D CRS)."})
+    crs_transformation = fields.String(metadata={
+        "description": "The transformation PROJ applied, e.g. 'WGS 84 to EGM96 height (1) + UTM zone 32N'."})
 
 
 class PointResult(Schema):

@@ -99,7 +99,11 @@ class Position(Schema):
         "example": [0.0, 0.0, 0.0]})
     crs = fields.String(metadata={"description": "The CRS asked for with `?crs=`, only then."})
     crs_xyz = fields.List(fields.Float(), metadata={"description": "The position in `crs` (x/easting, "
-                                                                   "y/northing, height), only with `?crs=`."})
+                                                                   "y/northing, height), only with `?crs=`; "
+                                                                   "the height is the CRS's own (geoid grid "
+                                                                   "for a compound CRS)."})
+    crs_transformation = fields.String(metadata={"description": "The transformation PROJ applied, only with "
+                                                                "`?crs=`."})
 
 
 class Attitude(Schema):

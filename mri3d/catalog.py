@@ -16,7 +16,7 @@ from pyproj import Geod
 from db import records
 from db.store import Store
 from mri3d.errors import InputError, NotFoundError, StorageError
-from mri3d.geodesy import LocalFrame, check_geodetic, crs_from_geodetic, near_box
+from mri3d.geodesy import LocalFrame, check_geodetic, crs_from_geodetic, near_box, transformation_description
 from mri3d.ingest import SUFFIXES
 from mri3d.rotations import opk_from_R_enu_from_cam, rpy_from_R_nav_from_imu
 
@@ -80,6 +80,7 @@ def image_json(store: Store, image_id: int, frame: LocalFrame | None = None, crs
     if crs:
         position["crs"] = crs
         position["crs_xyz"] = crs_from_geodetic(crs, row["lat_deg"], row["lon_deg"], row["h_m"])[0].tolist()
+        position["crs_transformation"] = transformation_description("EPSG:4979", crs)
     return {
         "id": row["id"], "drive": row["drive_name"],
         "time": time_json(row["t_s"], row["time_scale"], row["time_origin_s"], row["source_time"]),

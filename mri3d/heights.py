@@ -9,11 +9,12 @@ A trajectory states the datum of its heights:
 - ``receiver``: heights above the geoid with N from the NMEA GGA sentence itself.
 
 A grid is looked for in this order: the file the user names (``--geoid-grid``,
-the manifest's ``geoid_grid``, or ``$MRI3D_GEOID_GRID``), then PROJ's data
-directories (pyproj's own, ``$PROJ_DATA``, ``/usr/share/proj`` where Debian's
-``proj-data`` puts ``egm96_15.gtx``). If none is found, or the point lies
-outside the grid, a :class:`DatumError` says so: heights are never silently
-left on the wrong datum.
+the manifest's ``geoid_grid``, or ``$MRI3D_GEOID_GRID``), then the folders of
+:func:`mri3d.proj_grids.grid_dirs` (``$MRI3D_GRID_DIR``, PROJ's data
+directories, ``/usr/share/proj`` where Debian's ``proj-data`` puts
+``egm96_15.gtx``, and last mri3d's bundled EGM96 crop for central Europe). If
+none is found, or the point lies outside the grid, a :class:`DatumError` says
+so: heights are never silently left on the wrong datum.
 """
 
 from __future__ import annotations
@@ -23,10 +24,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import pyproj.datadir
 
 from mri3d.errors import DatumError, InputError
 from mri3d.geodesy import _pipeline
+from mri3d.proj_grids import grid_dirs
 
 GRID_FILES = {
     "EGM96": ("us_nga_egm96_15.tif", "egm96_15.gtx"),
@@ -36,11 +37,7 @@ DATUMS = ("ellipsoidal", "receiver", *GRID_FILES)
 
 
 def _search_dirs() -> list[Path]:
-    dirs = [Path(d) for d in pyproj.datadir.get_data_dir().split(os.pathsep) if d]
-    for var in ("PROJ_DATA", "PROJ_LIB"):
-        dirs += [Path(d) for d in os.environ.get(var, "").split(os.pathsep) if d]
-    dirs += [Path("/usr/share/proj"), Path("/usr/local/share/proj")]
-    return dirs
+    return grid_dirs()
 
 
 def find_geoid_grid(model: str, grid: str | os.PathLike | None = None) -> Path:

@@ -26,7 +26,7 @@ from db import records
 from db.store import Store
 from mri3d.catalog import check_id, project_frame
 from mri3d.errors import GeometryError, InputError, NotFoundError, StorageError
-from mri3d.geodesy import LocalFrame, crs_from_geodetic
+from mri3d.geodesy import LocalFrame, crs_from_geodetic, transformation_description
 from mri3d.ingest import SUFFIXES
 from mri3d.rectification import PairRectification, rectification_for_pair, undistorted_pixels
 from mri3d.rotations import skew
@@ -329,6 +329,7 @@ def point_json(p: PointMeasurement, crs: str | None = None) -> dict:
     if crs:
         position["crs"] = crs
         position["crs_xyz"] = crs_from_geodetic(crs, lat, lon, h)[0].tolist()
+        position["crs_transformation"] = transformation_description("EPSG:4979", crs)
         J = crs_jacobian(p.frame, p.X_enu, crs)
         extra_cov["covariance_crs"] = (J @ r.cov_total @ J.T).tolist()
         extra_cov["sigma_crs"] = np.sqrt(np.diag(J @ r.cov_total @ J.T)).tolist()
