@@ -58,9 +58,15 @@ def test_egm96_compound_crs_applies_the_geoid():
     np.testing.assert_allclose(back, [lat, lon, h], atol=1e-7)
 
 
-def test_points_outside_the_bundled_grid_are_refused():
+def test_points_outside_the_bundled_grid_are_refused(monkeypatch):
+    import mri3d.proj_grids as proj_grids
+
+    monkeypatch.setattr(proj_grids, "_SYSTEM_DIRS", ())  # only the bundled crop, even where proj-data is installed
+    for var in ("MRI3D_GRID_DIR", "PROJ_DATA", "PROJ_LIB"):
+        monkeypatch.delenv(var, raising=False)
     with pytest.raises(DatumError, match="outside the grid"):
         crs_from_geodetic(UTM_EGM96, 40.0, 8.0, 100.0)
+    assert crs_from_geodetic(UTM_EGM96, *KARLSRUHE, 164.036)[0, 2] == pytest.approx(115.857, abs=0.01)
 
 
 @pytest.mark.parametrize("crs, grid", [("EPSG:4326+3855", "egm08"), ("EPSG:25832+7837", "gcg2016")])
