@@ -50,12 +50,40 @@ Refusals (``GeometryError``)
 The window is not inside the left image, or the search strip has no room in
 the right image; too little texture (weighted grey-level std of the template
 below ``min_texture``); the peak lies on the edge of the search range
-(disparity limit or image border: the match may lie outside; or the
-``+-band_px`` row limit: linear texture or a pair not rectified that well);
-peak score below ``min_score``; ``second_score / score`` above
-``max_ambiguity`` (repetitive texture); the peak is not a proper 2D maximum
-(H not negative definite, or the fit leaves the 3 x 3 cell: a linear
-feature whose position along itself is undetermined).
+(disparity limit or image border: the match may lie outside it). Candidates
+are the rows strictly inside the ``+-band_px`` band; a peak whose neighbour
+on the band's edge row is higher is refused (linear texture or a pair not
+rectified that well). Then, in this order:
+
+- weak match: peak score below ``min_score``;
+- window sizes disagree: the centre ``check_window_px`` x ``check_window_px``
+  part of the template (same relative Gaussian weight), searched over the same
+  strip, has its best match more than 1 px (u or v) from the main window's. A
+  window straddling a depth edge is pulled to the stronger texture's
+  disparity; a smaller window sees less of the other surface;
+- ambiguous match: ``second_score / score`` above ``max_ambiguity``
+  (repetitive texture), the second peak being the best outside the peak's lobe;
+- left-right inconsistent: the right window at the (integer) match, searched
+  back along the left image's row over the same disparity range, lands more
+  than ``max_lr_diff_px`` from the forward disparity (an occlusion, or a left
+  point that only looks like the right one: its own conjugate is hidden);
+- the peak is not a proper 2D maximum (H not negative definite, or the fit
+  leaves the 3 x 3 cell: a linear feature whose position along itself is
+  undetermined), or the subpixel refinement does not converge.
+
+The two consistency checks are what allow the looser ``min_score`` (0.7,
+was 0.8), ``max_ambiguity`` (0.97, was 0.9) and ``min_texture`` (2, was 4)
+defaults. Measured by bench/calibrate_matcher.py at 1000 seeded random
+pixels each (results in bench/results/matcher_calibration.json): Middlebury
+Motorcycle answered 49 % -> 65 %, blunders (> 3 px) 3.3 % -> 2.8 % of the
+answers; Middlebury Aloe 52 % -> 62 %, blunders 1.0 % -> 0.3 %; the real
+Karlsruhe drive 36 % -> 42 %. The checks do not catch every depth-edge
+blunder: where the whole window is dominated by a strongly textured
+foreground ("fattening", the pixel within ~4 px of the edge on the faint
+side) both windows and the back-match agree on the wrong disparity.
+``Match.disagreement_px`` (the larger of the second window's and the
+back-match's disparity differences, integer peak + parabola) flags the
+borderline cases; it does not enter ``sigma_px``.
 
 Precision: ``Match.sigma_px``
 -----------------------------
@@ -88,20 +116,22 @@ times too optimistic. The reported sigma is
 
     sigma_px = sqrt((SIGMA_SCALE * sigma_noise_px)^2 + SIGMA_FLOOR_PX^2)
 
-with both constants fitted (maximum likelihood of a Gaussian truncated at
-1 px) to 600 accepted matches at random pixels of the Middlebury 2014
-Motorcycle pair (quarter size) against its ground-truth disparity, and
-checked on another random sample of the same pair in
-tests/test_stereo_match.py (RMS of error / sigma_px 0.95-1.05 over seeds). That is
-one scene at one resolution: treat the constants as a calibration to be
-redone for a very different camera. On the Middlebury 2006 Aloe pair
-(full size, OpenCV's samples) the same constants gave an RMS of 0.88-0.94
-after adding the GT's integer quantisation. ``sigma_px`` describes correct
-matches; blunders are what the refusals are for, and they are not perfect:
-at seeded random textured, non-occluded Motorcycle pixels about 45 % of the
-matches are refused and 8-14 % of the accepted ones are more than 1 px off,
-almost all where the window straddles a depth edge. A large ``sigma_px``
-flags them: 3 % blunders below 0.25 px, 31 % above 0.4 px.
+with both constants fitted out of sample by bench/calibrate_matcher.py:
+maximum likelihood of a Gaussian of this sigma plus a uniform blunder
+component, on 1000 seeded random non-occluded pixels of the Middlebury 2014
+Motorcycle pair (quarter size; search range of a point 1 m away, as the
+measurement service uses), and reported on the pairs not used to fit. On
+Middlebury 2006 Aloe (full size, integer GT: its rounding, 1/12 px^2, added
+to sigma^2) 96.0 % of the answers are within 1.96 sigma_px and the RMS of
+error / sigma is 1.01 for |error| <= 3 px; the reverse fit (on Aloe: 4.2,
+0.26 px) gives 90.1 % on Motorcycle, whose 2.8 % blunders and 4.4 % 1-3 px
+errors at depth edges no sigma model of the match itself predicts (in-sample
+88.8 %). On rendered street scenes with blur and noise sigma_px is
+conservative (99.4 % within 1.96 sigma, RMS 0.44); on the real Karlsruhe
+drive the y-parallax about each pair's median, with sigma_px as its sigma,
+gives 97.1 %. ``sigma_px`` describes correct matches; blunders are what the
+refusals are for. Treat the constants as a calibration to be redone for a
+very different camera.
 """
 
 from __future__ import annotations
@@ -115,14 +145,26 @@ from scipy import ndimage
 
 from mri3d.errors import GeometryError, InputError
 
-MIN_TEXTURE = 4.0
+MIN_TEXTURE = 2.0
 """Default minimum weighted grey-level std of the template (grey levels of the image, e.g. 8-bit)."""
 
-SIGMA_SCALE = 5.4
-"""Factor on the white-noise precision for real pairs (Middlebury Motorcycle ML fit: 5.4 +- 0.8)."""
+SIGMA_SCALE = 6.0
+"""Factor on the white-noise precision for real pairs (bench/calibrate_matcher.py, fitted on Motorcycle)."""
 
-SIGMA_FLOOR_PX = 0.18
-"""Floor of the match precision for real pairs, pixels (Middlebury Motorcycle ML fit: 0.18 +- 0.03)."""
+SIGMA_FLOOR_PX = 0.10
+"""Floor of the match precision for real pairs, pixels (bench/calibrate_matcher.py, fitted on Motorcycle)."""
+
+MIN_SCORE = 0.7
+"""Default minimum NCC of the peak (the consistency checks guard what a lower score lets through)."""
+
+MAX_AMBIGUITY = 0.97
+"""Default largest ratio of the second-best to the best NCC peak along the line (repetitive texture)."""
+
+CHECK_WINDOW_PX = 9
+"""Default side of the second, smaller window whose match must agree with the main window's (pixels)."""
+
+MAX_LR_DIFF_PX = 1.0
+"""Default largest difference of the right-to-left back-match's disparity from the match's (pixels)."""
 
 REFINE_ITERATIONS = 5
 """At most this many Newton steps of the subpixel peak on resampled right windows (0: none)."""
@@ -144,6 +186,7 @@ class Match:
     second_score: float         # best NCC outside the peak's lobe (ambiguity), integer positions; -1 if none
     sigma_px: float             # predicted 1-sigma of the match position along the epipolar line (pixels)
     sigma_noise_px: float = float("nan")  # the white-noise (Forstner) part alone, before SIGMA_SCALE and the floor
+    disagreement_px: float = 0.0  # largest |disparity difference| of the second window and the back-match (pixels)
 
 
 # ---- input checks -------------------------------------------------------------------------
@@ -201,8 +244,8 @@ def gaussian_mask(window_px: int, weight_sigma_px: float) -> np.ndarray | None:
 
 
 def match_point(left_rect, right_rect, uv_left_rect, window_px=15, min_disparity_px=0.0, max_disparity_px=None,
-                band_px=2, min_score=0.8, max_ambiguity=0.9, min_texture=MIN_TEXTURE,
-                weight_sigma_px=None) -> Match:
+                band_px=2, min_score=MIN_SCORE, max_ambiguity=MAX_AMBIGUITY, min_texture=MIN_TEXTURE,
+                weight_sigma_px=None, check_window_px=CHECK_WINDOW_PX, max_lr_diff_px=MAX_LR_DIFF_PX) -> Match:
     """Find the conjugate of the left rectified pixel ``uv_left_rect`` (u, v) in the right rectified image.
 
     ``window_px``: odd side of the correlation window. Disparities searched:
@@ -211,8 +254,12 @@ def match_point(left_rect, right_rect, uv_left_rect, window_px=15, min_disparity
     best score) and ``min_texture`` (weighted grey-level std of the template,
     in the image's grey levels) are the refusal thresholds;
     ``weight_sigma_px`` the Gaussian weight's sigma (``None``: window/4,
-    ``0``: unweighted). See the module docstring for the method, the
-    refusals and ``sigma_px``.
+    ``0``: unweighted). ``check_window_px``: odd side of the second, smaller
+    window whose best match must agree with the main one within 1 px
+    (``None``: no check). ``max_lr_diff_px``: largest disparity difference,
+    pixels, between the match and its right-to-left back-match (``None``: no
+    check). See the module docstring for the method, the refusals and
+    ``sigma_px``.
 
     Raises ``InputError`` for unusable arguments and ``GeometryError`` for a
     match that cannot be trusted.
@@ -245,6 +292,14 @@ def match_point(left_rect, right_rect, uv_left_rect, window_px=15, min_disparity
     min_texture = _finite_number(min_texture, "min_texture")
     if min_texture < 0:
         raise InputError("must be >= 0", "min_texture")
+    if check_window_px is not None:
+        check_window_px = _check_int(check_window_px, "check_window_px", 3)
+        if check_window_px % 2 == 0 or check_window_px >= window_px:
+            raise InputError(f"must be odd and smaller than window_px ({window_px})", "check_window_px")
+    if max_lr_diff_px is not None:
+        max_lr_diff_px = _finite_number(max_lr_diff_px, "max_lr_diff_px")
+        if max_lr_diff_px <= 0:
+            raise InputError("must be > 0 (None: no left-right check)", "max_lr_diff_px")
     if weight_sigma_px is None:
         weight_sigma_px = window_px / 4.0
     weight_sigma_px = _finite_number(weight_sigma_px, "weight_sigma_px")
@@ -285,7 +340,11 @@ def match_point(left_rect, right_rect, uv_left_rect, window_px=15, min_disparity
     ncc = cv2.matchTemplate(strip, template, cv2.TM_CCOEFF_NORMED, mask=mask).astype(np.float64)
     ncc = np.clip(np.nan_to_num(ncc, nan=-1.0, posinf=-1.0, neginf=-1.0), -1.0, 1.0)
     n_rows, n_cols = ncc.shape
-    i, j = (int(k) for k in np.unravel_index(int(np.argmax(ncc)), ncc.shape))
+    # Candidates: the rows strictly inside the band (a peak on its edge rows may lie beyond them).
+    top = 1 if n_rows >= 3 else 0
+    inner = ncc[top:n_rows - top]
+    i, j = (int(k) for k in np.unravel_index(int(np.argmax(inner)), inner.shape))
+    i += top
     score = float(ncc[i, j])
     d_peak = u0 - (cmin + j)
 
@@ -294,27 +353,27 @@ def match_point(left_rect, right_rect, uv_left_rect, window_px=15, min_disparity
         limit = "the right image border" if at_image else "the disparity limit"
         raise GeometryError(f"the correlation peak (score {score:.3f}) is on the edge of the search range at "
                             f"disparity {d_peak} px ({limit}): the match may lie outside it", FIELD)
-    if n_rows > 1 and (i == 0 or i == n_rows - 1):
-        dy = v0 - (rmin + i)
+    edge_rows = [k for k in (i - 1, i + 1) if top and k in (0, n_rows - 1)]
+    rising = [k for k in edge_rows if ncc[k, j - 1:j + 2].max() > score]
+    if n_rows == 2 or rising:
+        dy = v0 - (rmin + (rising[0] if rising else i))
         raise GeometryError(f"the correlation peak (score {score:.3f}) is on the edge of the +-{band_px} px row band "
                             f"(y-parallax {dy} px): linear texture, or the pair is not rectified that well", FIELD)
     if score < min_score:
         raise GeometryError(f"weak match: peak score {score:.3f} < min_score {min_score:g}", FIELD)
 
-    # Ambiguity: best score outside the peak's lobe (walk down to the local minima on either side).
-    profile = ncc.max(axis=0)
-    lo = hi = j
-    while lo > 0 and profile[lo - 1] < profile[lo]:
-        lo -= 1
-    while hi < n_cols - 1 and profile[hi + 1] < profile[hi]:
-        hi += 1
-    rest = np.concatenate([profile[:lo], profile[hi + 1:]])
-    second = float(rest.max()) if rest.size else -1.0
-    if second / score > max_ambiguity:
-        k = int(np.argmax(np.where((np.arange(n_cols) < lo) | (np.arange(n_cols) > hi), profile, -np.inf)))
-        raise GeometryError(f"ambiguous match: second peak {second:.3f} at disparity {u0 - (cmin + k)} px vs "
-                            f"{score:.3f} at {d_peak} px (ratio {second / score:.3f} > max_ambiguity "
-                            f"{max_ambiguity:g})", FIELD)
+    profile = inner.max(axis=0)
+    d_forward = u0 - (cmin + j + _parabola_offset(profile, j))   # the integer peak + a parabola, for the checks
+    disagreement = 0.0
+    if check_window_px is not None:
+        d_small = _check_second_window(strip, template, ncc, (i, j), check_window_px, weight_sigma_px / window_px,
+                                       u0 - cmin)
+        disagreement = abs(d_small - d_forward)
+    second = _check_ambiguity(profile, j, score, u0 - cmin, max_ambiguity)
+    if max_lr_diff_px is not None:
+        d_back = _check_left_right(left, right, (cmin + j, rmin + i), d_forward, (d_lo, d_hi), window_px, band_px,
+                                   mask, max_lr_diff_px)
+        disagreement = max(disagreement, abs(d_back - d_forward))
 
     # Subpixel peak: the quadratic through the matchTemplate samples, then refined on resampled windows.
     two_d = n_rows >= 3
@@ -352,7 +411,99 @@ def match_point(left_rect, right_rect, uv_left_rect, window_px=15, min_disparity
     u_r = x + (u - u0)
     v_r = y + (v - v0)
     return Match(uv_right_rect=np.array([u_r, v_r]), disparity_px=float(u - u_r), y_parallax_px=float(v - v_r),
-                 score=rho, second_score=second, sigma_px=sigma, sigma_noise_px=sigma_noise)
+                 score=rho, second_score=second, sigma_px=sigma, sigma_noise_px=sigma_noise,
+                 disagreement_px=disagreement)
+
+
+# ---- consistency checks -------------------------------------------------------------------
+
+
+def _parabola_offset(profile: np.ndarray, j: int) -> float:
+    """Subpixel offset (samples, within +-0.5) of the parabola through profile[j-1:j+2]; 0 at an end or a flat top."""
+    if j <= 0 or j >= len(profile) - 1:
+        return 0.0
+    a, b, c = profile[j - 1], profile[j], profile[j + 1]
+    curvature = a - 2.0 * b + c
+    return float(np.clip(0.5 * (a - c) / curvature, -0.5, 0.5)) if curvature < 0 else 0.0
+
+
+def _check_ambiguity(profile: np.ndarray, j: int, score: float, d_of_col0: int, max_ambiguity: float) -> float:
+    """Best NCC outside the peak's lobe (walk down to the local minima on either side); refuse above the ratio.
+
+    ``profile``: best NCC per column of the search strip (integer disparity ``d_of_col0 - column``).
+    """
+    n_cols = len(profile)
+    lo = hi = j
+    while lo > 0 and profile[lo - 1] < profile[lo]:
+        lo -= 1
+    while hi < n_cols - 1 and profile[hi + 1] < profile[hi]:
+        hi += 1
+    outside = (np.arange(n_cols) < lo) | (np.arange(n_cols) > hi)
+    if not outside.any():
+        return -1.0
+    k = int(np.argmax(np.where(outside, profile, -np.inf)))
+    second = float(profile[k])
+    if second / score > max_ambiguity:
+        raise GeometryError(f"ambiguous match: second peak {second:.3f} at disparity {d_of_col0 - k} px vs "
+                            f"{score:.3f} at {d_of_col0 - j} px (ratio {second / score:.3f} > max_ambiguity "
+                            f"{max_ambiguity:g})", FIELD)
+    return second
+
+
+def _check_second_window(strip: np.ndarray, template: np.ndarray, ncc: np.ndarray, peak: tuple[int, int],
+                         small_px: int, weight_ratio: float, d_of_col0: int) -> float:
+    """Refuse when the centre ``small_px`` x ``small_px`` part of the template finds its best match elsewhere.
+
+    A window straddling a depth edge is pulled to the disparity of the stronger texture; a smaller window
+    centred on the same pixel sees less of the other surface. Both search the same strip and rows; the
+    integer peaks must agree within 1 px in u and v. ``weight_ratio``: Gaussian weight sigma / window side.
+    Returns the small window's disparity (integer peak + parabola, pixels).
+    """
+    margin = (template.shape[0] - small_px) // 2
+    small = np.ascontiguousarray(template[margin:margin + small_px, margin:margin + small_px])
+    sub = np.ascontiguousarray(strip[margin:strip.shape[0] - margin, margin:strip.shape[1] - margin])
+    weights = gaussian_mask(small_px, weight_ratio * small_px) if weight_ratio > 0 else None
+    ncc_small = cv2.matchTemplate(sub, small, cv2.TM_CCOEFF_NORMED, mask=weights).astype(np.float64)
+    ncc_small = np.nan_to_num(ncc_small, nan=-1.0, posinf=-1.0, neginf=-1.0)
+    i2, j2 = (int(k) for k in np.unravel_index(int(np.argmax(ncc_small)), ncc_small.shape))
+    i, j = peak
+    if abs(j2 - j) > 1 or abs(i2 - i) > 1:
+        raise GeometryError(f"window sizes disagree: the {small_px} x {small_px} px window matches best at disparity "
+                            f"{d_of_col0 - j2} px (NCC {ncc_small[i2, j2]:.3f}), the {template.shape[0]} x "
+                            f"{template.shape[0]} px window at {d_of_col0 - j} px (NCC {ncc[i, j]:.3f}; "
+                            f"row offset {i2 - i:+d}): the window may straddle a depth edge", FIELD)
+    profile = ncc_small[i2]
+    return d_of_col0 - (j2 + _parabola_offset(profile, j2))
+
+
+def _check_left_right(left: np.ndarray, right: np.ndarray, cr: tuple[int, int], d_forward: float,
+                      d_range: tuple[int, int], window_px: int, band_px: int, mask, max_diff_px: float) -> float:
+    """Match the right window at integer (c, r) back into the left image; refuse if it does not return.
+
+    The back search covers left columns ``c + d`` for the same integer disparities ``d_range`` and rows
+    ``r +- band_px``; its peak disparity (parabola subpixel) must be within ``max_diff_px`` of
+    ``d_forward`` (the forward match's disparity at the same integer positions, pixels). Returns the
+    back-match's disparity (``d_forward`` when there is no room to search back).
+    """
+    c, r = cr
+    hw = window_px // 2
+    hL, wL = left.shape[:2]
+    back_template = _gray(right[r - hw:r + hw + 1, c - hw:c + hw + 1])
+    cmin, cmax = max(c + d_range[0], hw), min(c + d_range[1], wL - 1 - hw)
+    rmin, rmax = max(r - band_px, hw), min(r + band_px, hL - 1 - hw)
+    if cmax - cmin < 2 or rmin > rmax:
+        return d_forward  # no room to search back (the forward peak is then at the image border: refused earlier)
+    strip = _gray(left[rmin - hw:rmax + hw + 1, cmin - hw:cmax + hw + 1])
+    ncc = cv2.matchTemplate(strip, back_template, cv2.TM_CCOEFF_NORMED, mask=mask).astype(np.float64)
+    profile = np.nan_to_num(ncc, nan=-1.0, posinf=-1.0, neginf=-1.0).max(axis=0)
+    jb = int(np.argmax(profile))
+    d_back = cmin + jb + _parabola_offset(profile, jb) - c
+    if abs(d_back - d_forward) > max_diff_px:
+        raise GeometryError(f"left-right inconsistent: matched back from the right image at ({c}, {r}), the point "
+                            f"lands at disparity {d_back:.2f} px (NCC {profile[jb]:.3f}) instead of "
+                            f"{d_forward:.2f} px (|difference| {abs(d_back - d_forward):.2f} > max_lr_diff_px "
+                            f"{max_diff_px:g}): an occlusion or a depth edge", FIELD)
+    return d_back
 
 
 # ---- helpers ------------------------------------------------------------------------------

@@ -2,10 +2,11 @@
 
 Oracles are independent of the modules: the Middlebury 2014 Motorcycle ground-truth
 disparity and vertical disparity (fixtures/middlebury/motorcycle, read by the PFM
-reader below), images shifted by a known amount with cv2.warpAffine, synthetic
-cameras projecting known 3D points with cv2.projectPoints, and (when
-../shared/data is there) the OpenCV chessboard stereo set and the Middlebury 2006
-Aloe pair.
+reader below), the Middlebury 2006 Aloe pair's integer GT disparity
+(fixtures/opencv_aloe, held out from the sigma calibration), images shifted by a
+known amount with cv2.warpAffine, synthetic images composed with known integer
+disparities, synthetic cameras projecting known 3D points with cv2.projectPoints,
+and (when ../shared/data is there) the OpenCV chessboard stereo set.
 
 The numbers measured on Motorcycle are asserted with a margin and printed
 (``pytest -s``) so that a report can quote them.
@@ -30,7 +31,8 @@ from mri3d.rotations import Rx, Ry, Rz, invert_T, make_T
 from mri3d.stereo_match import Match, match_point
 
 MOTORCYCLE = FIXTURES / "middlebury" / "motorcycle"
-SEED = 20140924  # the test sample; the sigma constants were fitted on a different seed (1)
+ALOE = FIXTURES / "opencv_aloe"
+SEED = 20140924  # the test sample; bench/calibrate_matcher.py fitted the sigma constants on seed 1 of Motorcycle
 
 
 # ---- Middlebury files ------------------------------------------------------------------------
@@ -77,6 +79,9 @@ def motorcycle():
     }
 
 
+TEXTURED_STD = 8.0  # "textured" sample pixels: weighted grey-level std of the 15 x 15 window (fixed, not the matcher's)
+
+
 def weighted_std(gray: np.ndarray, u: int, v: int, window: int = 15) -> float:
     hw = window // 2
     w = stereo_match.gaussian_mask(window, window / 4.0).astype(float) ** 2
@@ -97,7 +102,7 @@ def motorcycle_run(motorcycle):
     rows, refused = [], []
     for k in rng.permutation(len(us)):
         u, v = int(us[k]), int(vs[k])
-        if weighted_std(gray, u, v) < 2 * stereo_match.MIN_TEXTURE:  # "textured": twice the refusal threshold
+        if weighted_std(gray, u, v) < TEXTURED_STD:
             continue
         try:
             m = match_point(mb["left"], mb["right"], (u, v), max_disparity_px=mb["calib"]["ndisp"])
@@ -162,14 +167,16 @@ def test_middlebury_disparity_accuracy(motorcycle_run):
     print(f"\nMotorcycle: {len(err)} matched of {n}; within 0.5 px {within_half:.3f}, within 1 px {within_one:.3f}, "
           f"median |error| {median:.3f} px, signed median {np.median(r['err']):+.3f} px; refused {refusal_rate:.3f}: "
           f"{reasons}")
-    # This seeded sample gives 0.915 within 1 px; six other seeds gave 0.857-0.887 (993 matches: 0.883).
-    # The blunders are where the window straddles a depth edge (107 of 116 touch an occluded pixel).
+    # This seeded sample gives 0.935 within 1 px and 33 % refused (before the second-window and left-right
+    # checks, with min_score 0.8 and max_ambiguity 0.9: 0.915 and 45 %). The blunders are where the window
+    # straddles a depth edge.
     assert within_one >= 0.85
     assert within_half >= 0.72
     assert median < 0.2
     assert abs(np.median(r["err"])) < 0.08     # other seeds: +0.02 .. +0.07 px (GT or method: below sigma / 3)
-    assert refusal_rate < 0.5
-    assert np.all(r["score"] >= 0.8) and np.all(r["second"] / r["score"] <= 0.9)
+    assert refusal_rate < 0.4
+    assert np.all(r["score"] >= stereo_match.MIN_SCORE)
+    assert np.all(r["second"] / r["score"] <= stereo_match.MAX_AMBIGUITY)
 
 
 def test_middlebury_y_parallax_against_gt(motorcycle_run):
@@ -564,31 +571,166 @@ def test_chessboard_stereo_rig_rectifies_to_equal_rows():
     assert np.sqrt(np.mean(raw_dy ** 2)) > 5            # it really was not rectified
 
 
-@pytest.mark.shared_data
-def test_sigma_calibration_transfers_to_aloe():
-    """An independent pair (Middlebury 2006 Aloe, full size) checks the constants fitted on Motorcycle."""
-    data = shared("opencv_samples_stereo", "samples", "data")
-    left = cv2.imread(str(data / "aloeL.jpg"), cv2.IMREAD_COLOR)
-    right = cv2.imread(str(data / "aloeR.jpg"), cv2.IMREAD_COLOR)
-    gt = cv2.imread(str(data / "aloeGT.png"), cv2.IMREAD_GRAYSCALE).astype(float)   # integer disparities, 0 = none
+# ---- consistency checks and the held-out calibration -------------------------------------------
+
+
+def old_behaviour(**kwargs) -> dict:
+    """The matcher's settings before the consistency checks (issue 10): checks off, old thresholds."""
+    return {"min_score": 0.8, "max_ambiguity": 0.9, "check_window_px": None, "max_lr_diff_px": None, **kwargs}
+
+
+# (u, v) on Motorcycle where the window straddles a depth edge (GT disparities 31.6-45.9, 33.2-50.4 and
+# 56.6-62.4 px inside the 15 x 15 window) and the match without the checks is 4-12 px off the GT.
+MOTORCYCLE_EDGE_BLUNDERS = [(176, 347), (240, 345), (457, 191)]
+
+
+@pytest.mark.parametrize("uv", MOTORCYCLE_EDGE_BLUNDERS)
+def test_depth_edge_blunder_on_motorcycle_is_refused(motorcycle, uv):
+    mb = motorcycle
+    u, v = uv
+    window_gt = mb["d"][v - 7:v + 8, u - 7:u + 8]
+    assert np.nanmax(window_gt) - np.nanmin(window_gt) > 5       # the GT says: a depth edge in the window
+    assert mb["mask"][v, u] == 255                                # and the pixel itself is visible in both
+    ndisp = mb["calib"]["ndisp"]
+    before = match_point(mb["left"], mb["right"], uv, max_disparity_px=ndisp, **old_behaviour())
+    assert abs(before.disparity_px - mb["d"][v, u]) > 3          # a blunder passed before ...
+    assert abs(before.disparity_px - mb["d"][v, u]) > 5 * before.sigma_px   # ... with a small sigma
+    reason = refusal(mb["left"], mb["right"], uv, max_disparity_px=ndisp)
+    assert "window sizes disagree" in reason and "9 x 9 px" in reason
+
+
+def look_alike_pair(seed: int = 31):
+    """Left image with two copies of one patch (a clean one and a faded, noisy one), right image with one.
+
+    The background has disparity 10. The clean copy, centred on left (300, 120), is at right (230, 120)
+    (disparity 70). The faded copy, centred on left (250, 120), would be at right (240, 120), where the
+    clean copy covers it: its true conjugate is hidden, and any answer for it is a blunder.
+    """
+    rng = np.random.default_rng(seed)
+    left = band_limited_texture(rng, (240, 400))
+    right = shifted(left, -10.0, 0.0)
+    patch = band_limited_texture(rng, (41, 41), blur_px=1.5)
+    left[100:141, 280:321] = patch
+    left[100:141, 230:271] = 128.0 + 0.8 * (patch - 128.0) + rng.normal(0, 4.0, patch.shape)
+    right[100:141, 210:251] = patch
+    return left.astype(np.float32), right.astype(np.float32)
+
+
+def test_left_right_check_refuses_a_look_alike():
+    left, right = look_alike_pair()
+    clean = match_point(left, right, (300, 120), max_disparity_px=100)
+    assert clean.disparity_px == pytest.approx(70.0, abs=0.1)           # the true conjugate is found
+    before = match_point(left, right, (250, 120), max_disparity_px=100, **old_behaviour())
+    assert before.disparity_px == pytest.approx(20.0, abs=0.5)          # the faded copy took the clean one's
+    # conjugate (a blunder: its own is hidden), with a small sigma
+    assert before.sigma_px < 0.5
+    reason = refusal(left, right, (250, 120), max_disparity_px=100, check_window_px=None)
+    assert "left-right inconsistent" in reason and "70." in reason       # back-matched onto the clean copy
+    assert refusal(left, right, (250, 120), max_disparity_px=100)        # and refused with all checks on
+
+
+def test_check_arguments():
+    img = band_limited_texture(np.random.default_rng(9))
+    for kwargs, field in (({"check_window_px": 8}, "check_window_px"), ({"check_window_px": 15}, "check_window_px"),
+                          ({"max_lr_diff_px": 0}, "max_lr_diff_px"), ({"max_lr_diff_px": "x"}, "max_lr_diff_px")):
+        with pytest.raises(InputError) as info:
+            match_point(img, img, (200, 120), **kwargs)
+        assert info.value.field == field
+
+
+def test_aloe_fixture_is_the_upstream_file():
+    digests = {"aloeL.jpg": "cce5736808efe80d9f04b118dbb978c344d4345672b332718c3e039a3eeb8eee",
+               "aloeR.jpg": "9b23100df31a846bc6e6a6545563b2b4120b948c9835c7d36cde00af77f4503e",
+               "aloeGT.png": "39ce4f3cb48d797d1091c5152f93361d8104298c337f8a1c134d87dda3442c04"}
+    for name, digest in digests.items():
+        assert hashlib.sha256((ALOE / name).read_bytes()).hexdigest() == digest     # SOURCE.md
+
+
+def test_sigma_holds_out_of_sample_on_aloe():
+    """Constants fitted on Motorcycle only; on Aloe (never used to fit) ~95 % of answers within 1.96 sigma."""
+    left = cv2.imread(str(ALOE / "aloeL.jpg"), cv2.IMREAD_COLOR)
+    right = cv2.imread(str(ALOE / "aloeR.jpg"), cv2.IMREAD_COLOR)
+    gt = cv2.imread(str(ALOE / "aloeGT.png"), cv2.IMREAD_GRAYSCALE).astype(float)   # integer px, 0 = unknown
     h, w = gt.shape
+    ok = gt > 0
+    ok[:20], ok[-20:], ok[:, :20], ok[:, -20:] = False, False, False, False
+    vs, us = np.nonzero(ok)
     rng = np.random.default_rng(SEED)
-    vs, us = np.nonzero(gt[8:h - 8, 8:w - 8] > 0)
     err, sigma, tried = [], [], 0
-    for k in rng.permutation(len(us))[:500]:
-        u, v = int(us[k]) + 8, int(vs[k]) + 8
+    for k in rng.choice(len(us), 300, replace=False):
+        u, v = int(us[k]), int(vs[k])
         tried += 1
         try:
-            m = match_point(left, right, (u, v), max_disparity_px=230)
+            m = match_point(left, right, (u, v), max_disparity_px=255)
         except GeometryError:
             continue
         err.append(m.disparity_px - gt[v, u])
         sigma.append(m.sigma_px)
     err, sigma = np.array(err), np.array(sigma)
-    good = np.abs(err) < 1.0
-    z = err[good] / np.sqrt(sigma[good] ** 2 + 1 / 12)    # + the GT's integer quantisation
-    rms_z = float(np.sqrt(np.mean(z ** 2)))
-    print(f"\nAloe: matched {len(err)} of {tried}; within 1 px {good.mean():.3f}, median |error| "
-          f"{np.median(np.abs(err)):.3f} px; RMS(error / sqrt(sigma^2 + 1/12)) {rms_z:.3f}")
-    assert good.mean() > 0.9
-    assert 0.6 <= rms_z <= 1.4
+    sigma_gt = np.sqrt(sigma ** 2 + 1 / 12)                 # + the GT's integer rounding (uniform, 1/12 px^2)
+    z = err / sigma_gt
+    inlier = np.abs(err) <= 3
+    coverage = float(np.mean(np.abs(z) <= 1.96))
+    rms_inlier = float(np.sqrt(np.mean(z[inlier] ** 2)))
+    print(f"\nAloe (held out): answered {len(err)} of {tried}; |error| > 3 px {1 - inlier.mean():.3f}, > 1 px "
+          f"{np.mean(np.abs(err) > 1):.3f}; coverage at 1.96 sigma {coverage:.3f}; RMS(z) for |error| <= 3 px "
+          f"{rms_inlier:.3f}; median sigma_px {np.median(sigma):.3f}")
+    # bench/calibrate_matcher.py (1000 other pixels): coverage 0.96, RMS(z) 1.0, blunders 0.3 %, 62 % answered
+    assert 0.90 <= coverage <= 0.99
+    assert 0.75 <= rms_inlier <= 1.3
+    assert np.mean(~inlier) < 0.02
+    assert len(err) / tried > 0.5
+
+
+def step_edge_pair(seed: int = 21):
+    """A strongly textured foreground slab (disparity 30, left columns 200-319) before a faint background (10).
+
+    Composed with integer disparities (exact), then blurred (sigma 0.8 px) with white noise (2 grey
+    levels) and 8-bit rounding, independently in both images. Returns left, right, true disparity per left
+    column, and the columns whose true conjugate is hidden in the right image (none are used).
+    """
+    rng = np.random.default_rng(seed)
+    h, w, d_bg, d_fg, c0, c1 = 200, 480, 10, 30, 200, 320
+    bg = 128.0 + 0.3 * (band_limited_texture(rng, (h, w + 40)) - 128.0)      # grey-level std 12
+    fg = band_limited_texture(rng, (h, w + 40), blur_px=1.2)                  # std 40
+    left = bg[:, :w].copy()
+    left[:, c0:c1] = fg[:, c0:c1]
+    x = np.arange(w)
+    right = bg[:, x + d_bg]
+    on_fg = (x + d_fg >= c0) & (x + d_fg < c1)
+    right[:, on_fg] = fg[:, (x + d_fg)[on_fg]]
+
+    def camera(img):
+        noisy = cv2.GaussianBlur(img, (0, 0), 0.8) + rng.normal(0, 2.0, img.shape)
+        return np.clip(np.round(noisy), 0, 255).astype(np.uint8)
+
+    truth = np.where((x >= c0) & (x < c1), d_fg, d_bg).astype(float)
+    hidden = (x >= c0 - (d_fg - d_bg)) & (x < c0)
+    edge_distance = np.minimum(np.abs(x - c0 + 0.5), np.abs(x - c1 + 0.5)) - 0.5   # px from the nearest edge
+    return camera(left), camera(right), truth, hidden, edge_distance
+
+
+def test_synthetic_step_edge_sigma_and_blunders():
+    """Known truth with a depth edge, blur and noise: errors beyond 1 px only where the window straddles it."""
+    left, right, truth, hidden, edge_distance = step_edge_pair()
+    rng = np.random.default_rng(5)
+    rows = []
+    for _ in range(400):
+        u, v = int(rng.integers(60, 430)), int(rng.integers(20, 180))
+        if hidden[u]:
+            continue
+        try:
+            m = match_point(left, right, (u, v), max_disparity_px=60)
+        except GeometryError:
+            continue
+        rows.append((m.disparity_px - truth[u], m.sigma_px, edge_distance[u]))
+    err, sigma, dist = np.array(rows).T
+    bad = np.abs(err) > 1
+    print(f"\nstep edge: {len(err)} answers, {bad.sum()} more than 1 px off (at {np.unique(dist[bad])} px from the "
+          f"edge); coverage at 1.96 sigma {np.mean(np.abs(err) <= 1.96 * sigma):.3f}, away from the edge "
+          f"{np.mean(np.abs(err[dist > 7]) <= 1.96 * sigma[dist > 7]):.3f}")
+    assert len(err) > 200
+    assert np.all(dist[bad] <= 7)                  # only windows (15 px) straddling the edge go wrong
+    far = dist > 7
+    assert np.mean(np.abs(err[far]) <= 1.96 * sigma[far]) >= 0.95
+    assert np.mean(np.abs(err) <= 1.96 * sigma) >= 0.9
