@@ -20,6 +20,11 @@ without its stored-poses part (the right one where the truth shares the stored p
 Karlsruhe). A picture: error against
 the predicted sigma, docs/relocalize_eval.png.
 
+Runs from a fresh clone: a section whose data (../shared, or the Lund reference that
+bench/lund_reference.py makes) is absent says so and is skipped, a section that fails is reported
+as failed (exit status 1) and the others' results are still written; the JSON holds this run's
+results only (no merging with an earlier file).
+
     python bench/relocalize_eval.py [--sections synthetic,strecha,karlsruhe,lund] [--out bench/results/relocalize_eval.json]
 """
 
@@ -27,10 +32,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import sys
 import tempfile
 import time
+import traceback
 from pathlib import Path
 
 import cv2
@@ -45,13 +52,14 @@ from mri3d.errors import GeometryError  # noqa: E402
 from mri3d.ingest import ingest  # noqa: E402
 from mri3d.manifest import load_manifest  # noqa: E402
 from mri3d.measure import load_camera  # noqa: E402
-from mri3d.relocalize import relocalize  # noqa: E402
+from mri3d.relocalize import OBSERVATION_INFLATION, relocalize  # noqa: E402
 from synthetic.scene import build_scene  # noqa: E402
 from test_relocalize import K_SYN, SIZE, look, photo_set, read_strecha_camera, rotation_error_deg  # noqa: E402
 
 STRECHA_SIGMA_M, STRECHA_SIGMA_DEG = 1e-3, 1e-3   # assumed accuracy of the Strecha ground-truth cameras
 THRESHOLDS = [(0.25, 2.0), (0.5, 5.0), (5.0, 10.0)]
 CHI2_3_99 = 11.345
+CHI2_3_95 = 7.815
 
 
 def outcome(r: dict | None, T_true: np.ndarray, seconds: float, label: str, error: str | None = None) -> dict:
@@ -61,12 +69,17 @@ def outcome(r: dict | None, T_true: np.ndarray, seconds: float, label: str, erro
     e = np.array(r["position"]["enu_m"]) - T_true[:3, 3]
     C = np.array(r["covariance"]["matrix"])[:3, :3]
     C_obs = C - np.array(r["covariance_parts"]["stored_poses"])[:3, :3]   # the reported total less that part
+    parts = r["covariance_parts"]
+    C_unscaled = (np.array(parts["photo_keypoints"]) + np.array(parts["landmarks"]))[:3, :3]
     out = {"query": label, "refused": False, "position_error_m": float(np.linalg.norm(e)),
            "rotation_error_deg": rotation_error_deg(r["R_enu_from_cam"], T_true[:3, :3]),
            "predicted_sigma_m": float(np.sqrt(np.trace(C))), "nees_position": float(e @ np.linalg.solve(C, e)),
            "nees_position_without_stored_poses": float(e @ np.linalg.solve(C_obs, e)),
            "inliers": r["inliers"], "reprojection_rms_px": r["reprojection_rms_px"], "focal_px": r["focal_px"],
-           "seconds": seconds}
+           "seconds": seconds, "error_enu_m": e.tolist(),
+           # what a calibration of the observation factor needs: the parts before any factor (3x3 ENU, m^2)
+           "cov_observations_unscaled": C_unscaled.tolist(),
+           "cov_rest": (C - OBSERVATION_INFLATION ** 2 * C_unscaled).tolist()}
     print(f"  {label}: {out['position_error_m']:.4f} m, {out['rotation_error_deg']:.3f} deg, sigma "
           f"{out['predicted_sigma_m']:.4f} m, NEES {out['nees_position']:.2f} "
           f"({out['nees_position_without_stored_poses']:.2f} without the stored poses), {r['inliers']} inliers, "
@@ -97,6 +110,7 @@ def summary(rows: list[dict]) -> dict:
         s["median_nees_position"] = float(np.median(nees))
         s["mean_nees_position"] = float(np.mean(nees))
         s["fraction_nees_inside_99"] = float(np.mean(nees < CHI2_3_99))
+        s["fraction_nees_inside_95"] = float(np.mean(nees < CHI2_3_95))
         nees_obs = np.array([r["nees_position_without_stored_poses"] for r in ok])
         s["median_nees_without_stored_poses"] = float(np.median(nees_obs))
         s["fraction_nees_without_stored_poses_inside_99"] = float(np.mean(nees_obs < CHI2_3_99))
@@ -220,41 +234,96 @@ def picture(sections: dict, path: Path) -> None:
     fig.savefig(path, dpi=110)
 
 
+def nees_with_factor(rows: list[dict], factor: float) -> np.ndarray:
+    """Position NEES of the answered rows had the observation parts been multiplied by factor^2."""
+    out = []
+    for r in rows:
+        if not r["refused"]:
+            e = np.array(r["error_enu_m"])
+            C = factor ** 2 * np.array(r["cov_observations_unscaled"]) + np.array(r["cov_rest"])
+            out.append(float(e @ np.linalg.solve(C, e)))
+    return np.array(out)
+
+
+def calibration(rows: list[dict], calibrate: list[int], report: list[int]) -> dict:
+    """The observation factor that gives a mean position NEES of 3 on the rows ``calibrate`` (bisection on
+    log f), and what it gives on the rows ``report``, which it never saw."""
+    cal, rep = [rows[k] for k in calibrate], [rows[k] for k in report]
+    lo, hi = 0.1, 20.0
+    for _ in range(60):
+        mid = np.sqrt(lo * hi)
+        lo, hi = (mid, hi) if nees_with_factor(cal, mid).mean() > 3.0 else (lo, mid)
+    f = float(np.sqrt(lo * hi))
+    out = {"factor": f, "calibrated_on": [r["query"] for r in cal], "reported_on": [r["query"] for r in rep]}
+    for name, subset in (("calibration", cal), ("report", rep)):
+        for label, g in (("fitted", f), ("in_code", OBSERVATION_INFLATION)):
+            v = nees_with_factor(subset, g)
+            out[f"{name}_{label}"] = {"factor": g, "mean_nees": float(v.mean()), "median_nees": float(np.median(v)),
+                                      "fraction_inside_95": float(np.mean(v < CHI2_3_95))}
+    return out
+
+
+LUND_REFERENCE = ROOT / "bench" / "results" / "lund_reference.json"
+
+
+def run_section(name: str, work: Path, n_synthetic: int) -> tuple[dict, list[str]]:
+    """{label: rows} of one section and notes; FileNotFoundError when its data is absent."""
+    if name == "synthetic":
+        return {"synthetic": synthetic(work, n_synthetic)}, []
+    if name == "strecha":
+        if not (SHARED / "strecha_fountain_P11").is_dir():
+            raise FileNotFoundError("needs ../shared/data/strecha_fountain_P11")
+        known, estimated = strecha(work)
+        return {"strecha_true_K": known, "strecha_focal_estimated": estimated}, []
+    if name == "karlsruhe":
+        rows, source = karlsruhe(work)
+        return {"karlsruhe": rows}, [f"karlsruhe from {source}"]
+    if name == "lund":
+        if not (SHARED / "opensfm_berlin_lund").is_dir():
+            raise FileNotFoundError("needs ../shared/data/opensfm_berlin_lund")
+        if not LUND_REFERENCE.is_file():
+            raise FileNotFoundError(f"needs {LUND_REFERENCE.relative_to(ROOT)} (python bench/lund_reference.py, "
+                                    "which needs ../shared and COLMAP)")
+        return {"lund": lund(work)}, []
+    raise ValueError(f"unknown section {name!r}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sections", default="synthetic,strecha,karlsruhe,lund")
     ap.add_argument("--synthetic", type=int, default=20)
     ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "relocalize_eval.json"))
-    ap.add_argument("--picture", default=str(ROOT / "docs" / "relocalize_eval.png"))
+    ap.add_argument("--picture", default=str(ROOT / "docs" / "relocalize_eval.png"), help="'' for none")
     args = ap.parse_args()
-    wanted = args.sections.split(",")
-    rows, notes = {}, []
+    rows, notes, status = {}, [], {}
     t0 = time.perf_counter()
-    with tempfile.TemporaryDirectory() as tmp:
-        work = Path(tmp)
-        for name in wanted:
-            (work / name).mkdir()
-            print(f"{name}:", file=sys.stderr)
-            if name == "synthetic":
-                rows["synthetic"] = synthetic(work / name, args.synthetic)
-            elif name == "strecha" and (SHARED / "strecha_fountain_P11").is_dir():
-                rows["strecha_true_K"], rows["strecha_focal_estimated"] = strecha(work / name)
-            elif name == "karlsruhe":
-                rows["karlsruhe"], source = karlsruhe(work / name)
-                notes.append(f"karlsruhe from {source}")
-            elif name == "lund" and (SHARED / "opensfm_berlin_lund").is_dir():
-                rows["lund"] = lund(work / name)
-            else:
-                notes.append(f"{name}: skipped (no data)")
-    previous = json.loads(Path(args.out).read_text()) if Path(args.out).exists() else {}
-    rows = {**previous.get("queries", {}), **rows}     # a run of some sections keeps the others' results
+    for name in args.sections.split(","):
+        print(f"{name}:", file=sys.stderr)
+        with tempfile.TemporaryDirectory() as tmp:
+            try:
+                got, more = run_section(name, Path(tmp), args.synthetic)
+                rows.update(got)
+                notes += more
+                status[name] = "ran"
+            except FileNotFoundError as exc:       # data not in a fresh clone: said so, the others still run
+                status[name] = f"skipped: {exc}"
+            except Exception as exc:               # one section's failure keeps the others' results
+                status[name] = f"failed: {type(exc).__name__}: {exc}"
+                traceback.print_exc()
+        print(f"  {status[name]}", file=sys.stderr)
     result = {"machine": {"platform": platform.platform(), "python": platform.python_version(),
-                          "cpus": __import__("os").cpu_count()},
-              "seconds_total": time.perf_counter() - t0, "notes": notes,
-              "summary": {k: summary(v) for k, v in rows.items()}, "queries": rows}
+                          "cpus": os.cpu_count()},
+              "seconds_total": time.perf_counter() - t0, "sections": status, "notes": notes,
+              "summary": {k: summary(v) for k, v in rows.items()}, "queries": rows}   # this run's results only
+    if "strecha_true_K" in rows:   # the observation factor: fitted on the even photos, reported on the odd ones
+        result["observation_factor"] = calibration(rows["strecha_true_K"], list(range(0, 11, 2)), list(range(1, 11, 2)))
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(result, indent=1))
-    picture(rows, Path(args.picture))
-    print(json.dumps(result["summary"], indent=1))
+    if args.picture and rows:
+        picture(rows, Path(args.picture))
+    print(json.dumps({"sections": status, "summary": result["summary"]}, indent=1))
+    if any(v.startswith("failed") for v in status.values()):
+        sys.exit(1)
 
 
 if __name__ == "__main__":

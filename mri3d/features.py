@@ -7,6 +7,12 @@ keypoints can be used with the stored camera directly. The descriptors are
 OpenCV's SIFT descriptors rounded to uint8 (what is stored); ``match`` applies
 the RootSIFT normalisation (L1-normalise, square root; Arandjelovic &
 Zisserman 2012) to both sides before Lowe's ratio test and a mutual check.
+
+OpenCV's SIFT gives a keypoint with several dominant orientations once per orientation: 31-36 % of its
+keypoints share their pixel with another (measured on the Karlsruhe and synthetic images). They are one
+measurement of one image point, not independent ones, so ``extract`` keeps only the strongest
+(largest response) keypoint of each pixel position (``unique_positions``); counted twice they would make a
+pose's covariance too small, and a match to the second copy adds nothing.
 """
 
 from __future__ import annotations
@@ -38,9 +44,23 @@ def extract(gray_image: np.ndarray, max_side_px: int = MAX_SIDE_PX,
     kps, desc = sift.detectAndCompute(small, None)
     if desc is None or not kps:
         return np.zeros((0, 2), np.float32), np.zeros((0, 128), np.uint8)
+    keep = unique_positions(np.array([k.pt for k in kps], np.float64), np.array([k.response for k in kps]))
+    kps, desc = [kps[i] for i in keep], desc[keep]
     pts = np.array([k.pt for k in kps], np.float64)
     full = np.column_stack([(pts[:, 0] + 0.5) * sx - 0.5, (pts[:, 1] + 0.5) * sy - 0.5]).astype(np.float32)
     return full, np.clip(np.rint(desc), 0, 255).astype(np.uint8)
+
+
+def unique_positions(pts: np.ndarray, response: np.ndarray, tolerance_px: float = 0.01) -> np.ndarray:
+    """Ascending indices of the keypoints to keep: of those within ``tolerance_px`` of one position (pixels
+    of the image they were detected in; OpenCV's copies are at exactly the same position), the one with the
+    largest ``response`` (the first on a tie)."""
+    if len(pts) == 0:
+        return np.zeros(0, np.int64)
+    order = np.lexsort((np.arange(len(pts)), -np.asarray(response, float)))     # strongest first
+    cells = np.round(np.asarray(pts, float)[order] / tolerance_px).astype(np.int64)
+    _, first = np.unique(cells, axis=0, return_index=True)
+    return np.sort(order[first])
 
 
 def root_sift(desc: np.ndarray) -> np.ndarray:

@@ -11,8 +11,15 @@ dropped.
 Each landmark carries its image-noise covariance sigma^2 (A'A)^-1, with sigma estimated from
 the pair's own residuals (two rays, one redundant observation per point: the sum of the four
 squared residuals is sigma^2 chi^2(1), whose median is 0.455 sigma^2), never below
-``SIGMA_FLOOR_PX``. The error of the stored poses themselves is common to all landmarks of an
-image and is added when a photo is relocalised (:mod:`mri3d.relocalize`), not here.
+``SIGMA_FLOOR_PX``. The covariance is the full 3 x 3 of the intersection, so a far point's sigma
+along its ray is the stereo depth sigma Z^2 / (f B) sqrt(2) sigma: with the Karlsruhe rig (f = 645 px,
+B = 0.57 m) and 0.3 px, 1.8 m at 40 m (tests/test_relocalize.py pins it against that formula and
+against synthetic truth); :mod:`mri3d.relocalize` propagates it into the pose. What the residuals do
+not show: they measure the error across the epipolar line only, and for a rectified pair that is the
+y-parallax; an error along the line (the disparity) is assumed to be the same size. The error of the
+stored poses themselves is common to all landmarks of an image and is added when a photo is
+relocalised, not here. The keypoints are unique per pixel (:func:`mri3d.features.extract`), so no two
+landmarks of an image are one measurement.
 
 A landmark is stored with every image that observed it, indexed by that image's keypoint;
 when an image gets a landmark for the same keypoint from two partners, the one with the

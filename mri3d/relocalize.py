@@ -15,25 +15,43 @@
    dropping the blunders data snooping flags. The focal length is estimated with the pose unless the
    caller gives the camera (the EXIF focal, when present, is the starting value instead of a search).
 
-Covariance (ENU, e n u theta_e theta_n theta_u), the sum of three parts, each returned under
+Covariance (ENU, e n u theta_e theta_n theta_u), the sum of its parts, each returned under
 ``covariance_parts``:
 
 - ``photo_keypoints``: sigma^2 (A'A)^-1 of the resection, with sigma^2 the a-posteriori variance of the
   residuals less what the landmarks' own covariances put into them (never below 0.3 px);
-- ``landmarks``: the landmarks' independent image-noise covariances propagated through the resection
-  (``pose_covariance_from_points``);
+- ``landmarks``: the landmarks' image-noise covariances (:mod:`mri3d.landmarks`; a far stereo landmark's
+  sigma along its ray is the stereo depth sigma Z^2 / (f B) sqrt(2) sigma_px, metres at 30-50 m from a
+  0.57 m baseline) propagated through the resection (``pose_covariance_from_points``), independent
+  between landmarks;
 - ``stored_poses``: the error of the stored poses the landmarks hang from, common to all landmarks of one
   stored image or pair (a rigid shift and turn of that part of the map), propagated the same way.
+  ``covariance_subparts.stored_poses_attitude`` is the share of it due to the stored attitudes alone (not
+  added again): what a reference sharing the stored poses' GNSS position error still sees.
 
 Without a given camera a fourth part, ``principal_point``, propagates the principal point assumed at
 the image centre with a sigma of 1 % of the longer side (Strecha's is 16 px, 0.5 %, off centre).
 
-The total is OBSERVATION_INFLATION^2 (photo_keypoints + landmarks) + stored_poses (+ principal_point). The factor 2 is
-empirical: on synthetic renders with exact stored poses the two observation parts alone gave a mean
-position NEES of 8 instead of 3 (errors of neighbouring keypoints are correlated, e.g. by the
-perspective change between views, and do not average out as independent noise would; the residuals do
-not show it either: a cluster-robust estimate from them was smaller still). bench/relocalize_eval.py
-checks the calibrated total on synthetic, Strecha and Karlsruhe queries.
+Every photo keypoint, photo pixel and landmark counts once (:func:`_gather`; OpenCV's SIFT gives a
+keypoint once per dominant orientation, and :func:`mri3d.features.extract` keeps one per pixel): copies
+counted as independent inliers made the covariance too small, and an earlier version multiplied the two
+observation parts by 2^2 to make up for it. With the copies gone, the factor (OBSERVATION_INFLATION)
+is calibrated on real photos and reported on others it never saw (bench/relocalize_eval.py,
+``observation_factor``): fitted to a mean position NEES of 3 on the even-numbered Strecha fountain-P11
+photos (true K, the other ten stored with their cameras, whose accuracy the source does not state:
+assumed 1 mm and 0.001 deg; an error of theirs beyond that is absorbed here): 2.1; on the odd-numbered ones it gives a
+mean NEES of 1.8, all five inside the 95 % ellipsoid (factor 1: 4.5, four of five). On synthetic renders
+with 2 grey levels of noise and exact stored poses factor 1 is right (bench/relocalize_far.py's drive,
+seed 2031, 24 photos: mean NEES 3.6, 96 % inside the 95 % ellipsoid), so there 2.1 is conservative
+(tests/test_relocalize.py pins that on fixtures/reloc_synthetic): what the factor stands for is in real
+images and not in white noise, the errors of neighbouring keypoints that are correlated (the
+perspective change between views moves SIFT keypoints alike) and do not average out.
+
+Refusal when the map's parts disagree: every agreeing candidate with ``min_inliers`` of the final
+inliers is resected alone (focal length estimated and principal point part added as for the joint
+answer), and its camera centre compared with the joint one against its own covariance (chi2, 3 dof);
+beyond CONSISTENCY_CHI2 (99.9 %) the joint covariance cannot be trusted and the answer is a refusal
+with the figures (e.g. a stored pose off by more than its declared sigma).
 
 A given camera whose focal length the inliers contradict (by more than 3 % and 5 sigma) is refused.
 """
@@ -77,7 +95,8 @@ MIN_SPREAD = 0.02            # refuse when the inliers' convex hull covers less 
 PRIOR_RADIUS_M = 100.0       # search radius around an EXIF GNSS position (phone GNSS: 5-50 m)
 IMAGE_SIGMA_FLOOR_PX = 0.3   # smallest noise assumed for the photo's keypoints, feature pixels
 PRINCIPAL_POINT_SIGMA = 0.01  # of the longer side: where an uncalibrated photo's principal point may be
-OBSERVATION_INFLATION = 2.0  # sigma factor on the two observation parts, calibrated on synthetic renders (below)
+OBSERVATION_INFLATION = 2.1  # sigma factor on the two observation parts, calibrated on real photos (docstring)
+CONSISTENCY_CHI2 = 16.27     # chi2_3 at 99.9 %: one candidate's own centre this far from the joint one is refused
 FOCAL_MISMATCH = 0.03        # a given focal length off by more than this (and 5 sigma) is refused
 
 
@@ -251,8 +270,9 @@ def _hull_fraction(px: np.ndarray, size) -> float:
     return float(cv2.contourArea(cv2.convexHull(px.astype(np.float32)))) / float(size[0] * size[1])
 
 
-def _stored_pose_factor(store: Store, refs: list, X: np.ndarray) -> np.ndarray:
-    """F (3n, 6 m) with F F' the landmarks' covariance from the m stored poses they hang from."""
+def _stored_pose_factor(store: Store, refs: list, X: np.ndarray, attitude_only: bool = False) -> np.ndarray:
+    """F (3n, 6 m) with F F' the landmarks' covariance from the m stored poses they hang from; with
+    ``attitude_only`` from their attitude errors alone (position block and its correlations zeroed)."""
     keys = sorted(set(refs))
     F = np.zeros((3 * len(X), 6 * len(keys)))
     for k, key in enumerate(keys):
@@ -260,7 +280,10 @@ def _stored_pose_factor(store: Store, refs: list, X: np.ndarray) -> np.ndarray:
         image_id = store.one("SELECT left_image_id FROM pair WHERE id = ?", [ref_id])["left_image_id"] \
             if kind == "pair" else ref_id
         cam = load_camera(store, image_id)
-        w, V = np.linalg.eigh(0.5 * (cam.covariance + cam.covariance.T))
+        cov = 0.5 * (cam.covariance + cam.covariance.T)
+        if attitude_only:
+            cov = np.pad(cov[3:, 3:], ((3, 0), (3, 0)))
+        w, V = np.linalg.eigh(cov)
         S = V * np.sqrt(np.clip(w, 0, None))
         rows = np.array([j for j, r in enumerate(refs) if r == key])
         d = X[rows] - cam.T_enu_from_cam[:3, 3]
@@ -344,6 +367,57 @@ def _covariance_parts(store, K, r, X, C_lm, refs, estimate_focal, qscale) -> dic
     }
 
 
+def _stored_attitude_part(store, K, r, X, refs, estimate_focal) -> np.ndarray:
+    """(6, 6) ENU: the share of ``stored_poses`` due to the stored poses' attitude alone (their position block
+    zeroed). A reference that shares the stored poses' GNSS position error (the query frame's own GPS/INS pose)
+    does not share this: a stored camera turned by d_theta moves a photo d metres from it by d_theta x d."""
+    return pose_covariance_from_points(K, r.T_world_from_cam, X, estimate_focal=estimate_focal,
+                                       factor=_stored_pose_factor(store, refs, X, attitude_only=True))
+
+
+def _total(parts: dict) -> np.ndarray:
+    """The pose covariance (6, 6) ENU from its parts (the model the module docstring states)."""
+    return OBSERVATION_INFLATION ** 2 * (parts["photo_keypoints"] + parts["landmarks"]) + parts["stored_poses"] \
+        + parts.get("principal_point", 0.0)
+
+
+def _check_candidates_agree(store, near, K, uv, X, C_lm, used, refs, r, estimate_focal, pp_sigma_px, qscale,
+                            sigma_px, min_inliers) -> list[dict]:
+    """Each agreeing candidate with ``min_inliers`` of the final inliers resected alone, from the joint pose; its
+    camera centre against the joint one, chi2 = d' C_i^-1 d with C_i its own covariance (same model, its own
+    inliers and stored pose; the joint answer's error is left out, so the test errs towards answering). Raises
+    GeometryError when one exceeds CONSISTENCY_CHI2: the map's parts disagree about where the photo is by more
+    than the covariance allows, so the joint covariance cannot be trusted either. Returns the figures."""
+    out = []
+    if len(near) < 2:
+        return out
+    key = {ref: k for k, ref in enumerate(dict.fromkeys(refs))}
+    ref_of = np.array([key[x] for x in refs])             # the stored pose of each gathered row, as an integer
+    for c in near:
+        rows = used & (ref_of == key.get(c.reference, -1))
+        if rows.sum() < min_inliers or rows.sum() == used.sum():
+            continue
+        try:
+            ri = resect(K, uv[rows], X[rows], sigma_px=sigma_px * qscale, T_init=r.T_world_from_cam,
+                        estimate_focal=estimate_focal)
+        except (DegenerateGeometry, InvalidInput):
+            continue
+        parts = _covariance_parts(store, K, ri, X[rows], C_lm[rows], [c.reference] * int(rows.sum()), estimate_focal,
+                                  qscale)
+        if pp_sigma_px is not None:
+            parts["principal_point"] = pose_covariance_from_principal_point(K, ri.T_world_from_cam, X[rows],
+                                                                            pp_sigma_px, estimate_focal)
+        d = ri.T_world_from_cam[:3, 3] - r.T_world_from_cam[:3, 3]
+        chi2 = float(d @ np.linalg.solve(_total(parts)[:3, :3], d))
+        out.append({"image_id": c.image_id, "inliers": int(rows.sum()), "offset_m": float(np.linalg.norm(d)),
+                    "chi2": chi2})
+        if chi2 > CONSISTENCY_CHI2:
+            raise GeometryError(f"the agreeing images disagree beyond their covariance: image {c.image_id} alone "
+                                f"({int(rows.sum())} inliers) places the photo {np.linalg.norm(d):.2f} m from the "
+                                f"joint answer, chi2 {chi2:.1f} > {CONSISTENCY_CHI2} (3 dof, 99.9 %)", "photo")
+    return out
+
+
 def _check_given_focal(K, uv, X, r, qscale) -> None:
     """Refuse when the photo's inliers contradict the given focal length (a wrong K gives a confident wrong pose)."""
     try:
@@ -358,15 +432,22 @@ def _check_given_focal(K, uv, X, r, qscale) -> None:
 
 
 def _gather(near: list[Candidate], kp):
-    seen, q, X, C, refs = set(), [], [], [], []
+    """(photo keypoint indices, landmarks (n, 3), their covariances (n, 3, 3), references) of the agreeing
+    candidates, each photo keypoint, photo pixel and landmark counted once: a pixel with two keypoints (an older
+    database's or photo's SIFT orientation copies) or a landmark matched twice is one measurement, not two."""
+    seen_q, seen_px, seen_x, q, X, C, refs = set(), set(), set(), [], [], [], []
     for c in near:
         for qi, x, cv in zip(c.query_index, c.xyz, c.cov):
-            if int(qi) not in seen:
-                seen.add(int(qi))
-                q.append(int(qi))
-                X.append(x)
-                C.append(cv)
-                refs.append(c.reference)
+            px, key = tuple(np.round(kp[int(qi)], 2)), tuple(np.round(x, 6))
+            if int(qi) in seen_q or px in seen_px or key in seen_x:
+                continue
+            seen_q.add(int(qi))
+            seen_px.add(px)
+            seen_x.add(key)
+            q.append(int(qi))
+            X.append(x)
+            C.append(cv)
+            refs.append(c.reference)
     return np.array(q), np.array(X), np.array(C), refs
 
 
@@ -420,19 +501,24 @@ def _solve(store, near, kp, K, dist, camera_source, threshold, qscale, size, min
                             f"{MAX_RMS_PX * qscale:.2f} px ({figures})", "photo")
     if camera_source == "given":
         _check_given_focal(K, uv[used], X[used], r, qscale)
-    parts = _covariance_parts(store, K, r, X[used], C_lm[used], [refs[j] for j in np.flatnonzero(used)],
-                              estimate_focal, qscale)
+    used_refs = [refs[j] for j in np.flatnonzero(used)]
+    parts = _covariance_parts(store, K, r, X[used], C_lm[used], used_refs, estimate_focal, qscale)
     if camera_source != "given":   # the principal point of an uncalibrated photo is assumed at the centre
         parts["principal_point"] = pose_covariance_from_principal_point(
             K, r.T_world_from_cam, X[used], PRINCIPAL_POINT_SIGMA * max(size), estimate_focal)
-    cov = OBSERVATION_INFLATION ** 2 * (parts["photo_keypoints"] + parts["landmarks"]) + parts["stored_poses"] \
-        + parts.get("principal_point", 0.0)
+    cov = _total(parts)
+    pp_sigma_px = PRINCIPAL_POINT_SIGMA * max(size) if "principal_point" in parts else None
+    consistency = _check_candidates_agree(store, near, K, uv, X, C_lm, used, refs, r, estimate_focal, pp_sigma_px,
+                                          qscale, sigma_px, min_inliers)
     frame = project_frame(store, project_id)
     return {
         **pose_report(frame, r.T_world_from_cam, cov), "project_id": int(project_id),
         "covariance_parts": {k: v.tolist() for k, v in parts.items()},
+        "covariance_subparts": {"stored_poses_attitude": _stored_attitude_part(
+            store, K, r, X[used], used_refs, estimate_focal).tolist()},
         "covariance_model": f"{OBSERVATION_INFLATION:g}^2 (photo_keypoints + landmarks) + stored_poses"
                             + (" + principal_point" if "principal_point" in parts else ""),
+        "candidate_consistency": consistency,
         "dop": r.dop, "inliers": n_inl, "correspondences": int(len(q_idx)), "inlier_spread": spread,
         "reprojection_rms_px": float(r.sigma0_px), "variance_factor": float(r.sigma0),
         "focal_px": float(K[0, 0]), "focal_sigma_px": r.focal_sigma_px, "focal_estimated": estimate_focal,

@@ -343,3 +343,171 @@ def test_exif_focal_and_gnss_are_used_when_no_camera_is_given(synthetic):
     assert "principal_point" in r["covariance_parts"]
     no_exif = relocalize(store, buf.getvalue(), use_exif=False)
     assert no_exif["camera_source"] == "guess" and no_exif["prior"] is None
+
+
+# ---- the covariance against exact truth: fixtures/reloc_synthetic (a stereo drive, photos inside and beyond) ----
+
+FAR_FIXTURE = Path(__file__).resolve().parents[1] / "fixtures" / "reloc_synthetic"
+CHI2_3_95, CHI2_3_3SIGMA = 7.815, 14.16      # chi2 with 3 dof: 95 %, and 99.73 % (a 1-D 3 sigma)
+
+
+def _far_manifest(tmp: Path, truth: dict, shift_pair: int | None = None, shift_m=(0.0, 0.0, 0.0)) -> Path:
+    from tests.synthetic import far_drive
+    pairs = []
+    for k, p in enumerate(truth["pairs"]):
+        T = np.array(p["T_enu_from_left"])
+        if k == shift_pair:
+            T[:3, 3] += shift_m
+        pairs.append((FAR_FIXTURE / p["left"], FAR_FIXTURE / p["right"], T))
+    path = tmp / "manifest.json"
+    path.write_text(json.dumps(far_drive.manifest("reloc-fixture", np.array(truth["K"]), truth["size_px"], pairs)))
+    return path
+
+
+def _position_nees(answer: dict, T_true: np.ndarray) -> float:
+    e = np.array(answer["position"]["enu_m"]) - T_true[:3, 3]
+    return float(e @ np.linalg.solve(np.array(answer["covariance"]["matrix"])[:3, :3], e))
+
+
+@pytest.fixture(scope="module")
+def far_answers(tmp_path_factory):
+    """The fixture's five pairs stored with their exact poses (declared 0.1 mm, 0.0001 deg), every photo
+    relocalised with the true K: {photo name: answer dict or the GeometryError}."""
+    truth = json.loads((FAR_FIXTURE / "truth.json").read_text())
+    tmp = tmp_path_factory.mktemp("far")
+    answers = {}
+    with Store(tmp / "db.sqlite") as store:
+        assert ingest(store, load_manifest(_far_manifest(tmp, truth))).stored == len(truth["pairs"])
+        for q in truth["queries"]:
+            try:
+                answers[q["path"]] = relocalize(store, (FAR_FIXTURE / q["path"]).read_bytes(), camera={"K": truth["K"]})
+            except GeometryError as exc:
+                answers[q["path"]] = exc
+    return truth, answers
+
+
+def test_the_fixture_shows_what_its_truth_says():
+    """The stored truth is the images' (not the code's): a clean render at the truth pose differs from the stored
+    photo by the 2 grey levels of sensor noise only."""
+    from tests.synthetic import far_drive
+    from tests.synthetic.make_reloc_fixture import SEED
+    truth = json.loads((FAR_FIXTURE / "truth.json").read_text())
+    q = truth["queries"][-1]
+    clean = far_drive.street(SEED).render(np.array(truth["K"]), np.array(q["T_enu_from_cam"]), truth["size_px"],
+                                          gray=True).astype(float)
+    stored = cv2.imread(str(FAR_FIXTURE / q["path"]), cv2.IMREAD_GRAYSCALE).astype(float)
+    assert abs(np.mean(stored - clean)) < 0.1
+    assert np.std(stored - clean) == pytest.approx(far_drive.IMAGE_NOISE_DN, rel=0.1)
+
+
+def test_covariance_covers_the_error_inside_the_drive(far_answers):
+    """Photos between the stored pairs, stored poses exact, white image noise: every one answered.
+
+    The propagated model before the real-photo factor (photo keypoints + landmarks + stored poses, each as
+    computed) is honest here: a mean position NEES e' C^-1 e of chi2_3 size (3; a covariance 1.5x too small in
+    sigma gives about 7, one 2x too large 0.75). The reported covariance, with the factor calibrated on real
+    photos (OBSERVATION_INFLATION), is then conservative, never overconfident: at most one of the six outside
+    its 95 % ellipsoid, and not more than about 4x too large in sigma (mean NEES above 0.2)."""
+    from mri3d.relocalize import OBSERVATION_INFLATION
+    truth, answers = far_answers
+    inside = [q for q in truth["queries"] if q["kind"] == "inside"]
+    assert all(isinstance(answers[q["path"]], dict) for q in inside), {q["path"]: answers[q["path"]] for q in inside}
+    reported = np.array([_position_nees(answers[q["path"]], np.array(q["T_enu_from_cam"])) for q in inside])
+    model = []
+    for q in inside:
+        a, T = answers[q["path"]], np.array(q["T_enu_from_cam"])
+        parts = {k: np.array(v)[:3, :3] for k, v in a["covariance_parts"].items()}
+        e = np.array(a["position"]["enu_m"]) - T[:3, 3]
+        model.append(float(e @ np.linalg.solve(parts["photo_keypoints"] + parts["landmarks"] + parts["stored_poses"], e)))
+    model = np.array(model)
+    print(f"inside NEES, model {model.round(2)}, reported (factor {OBSERVATION_INFLATION}) {reported.round(2)}")
+    assert 1.0 < model.mean() < 7.0
+    assert np.sum(reported > CHI2_3_95) <= 1
+    assert 0.2 < reported.mean() < 7.0
+
+
+def test_photos_seen_only_from_afar_are_refused_or_covered(far_answers):
+    """Photos 5-25 m past the last pair (the drive saw those places from 10-60 m, depth sigmas of metres): each
+    is refused, or its error is inside its 3-sigma ellipsoid; the near ones are answered (not all refused)."""
+    truth, answers = far_answers
+    beyond = [q for q in truth["queries"] if q["kind"] == "beyond"]
+    for q in beyond:
+        a = answers[q["path"]]
+        if isinstance(a, dict):
+            nees = _position_nees(a, np.array(q["T_enu_from_cam"]))
+            print(f"{q['past_last_pair_m']:.1f} m past: NEES {nees:.2f}, sigma {a['sigma']['enu_m']}")
+            assert nees < CHI2_3_3SIGMA, (q, nees)
+        else:
+            print(f"{q['past_last_pair_m']:.1f} m past: refused ({a})")
+    assert isinstance(answers[beyond[0]["path"]], dict)
+
+
+def test_sift_copies_of_one_pixel_are_one_keypoint():
+    """OpenCV's SIFT returns a keypoint once per dominant orientation; extract keeps one per pixel (the
+    strongest) and nothing else is lost."""
+    from mri3d.features import unique_positions
+    img = cv2.imread(str(FAR_FIXTURE / "left_0.png"), cv2.IMREAD_GRAYSCALE)
+    raw = cv2.SIFT_create(nfeatures=4000).detect(img, None)
+    positions = np.unique(np.array([k.pt for k in raw]), axis=0)
+    assert len(positions) < 0.92 * len(raw)                     # over 8 % of OpenCV's keypoints are copies
+    kp, desc = extract(img)
+    assert len(np.unique(kp, axis=0)) == len(kp) == len(positions) == len(desc)
+    pts = np.array([[1.0, 2.0], [5.0, 5.0], [1.0, 2.0], [1.0, 2.004]])
+    assert unique_positions(pts, np.array([0.1, 0.5, 0.3, 0.2])).tolist() == [1, 2]
+
+
+def test_a_pixel_or_landmark_matched_twice_counts_once():
+    """Candidates from an older database (stored copies) or two pairs seeing one point: the joint
+    correspondences hold each photo keypoint, photo pixel and landmark once."""
+    from mri3d.relocalize import Candidate, _gather
+    kp = np.array([[10.0, 10.0], [10.0, 10.0], [50.0, 60.0], [70.0, 80.0]], np.float32)  # 0 and 1: one pixel
+    X = np.array([[1.0, 2.0, 10.0], [1.0, 2.0, 10.0], [3.0, 1.0, 12.0], [2.0, 2.0, 11.0]])
+    cov = np.tile(np.eye(3) * 1e-4, (4, 1, 1))
+    a = Candidate(1, 0.9, np.array([0, 1, 2]), X[:3], cov[:3], ("pair", 1))
+    b = Candidate(3, 0.8, np.array([2, 3]), X[[3, 1]], cov[:2], ("pair", 2))     # keypoint 3 sees landmark 1 again
+    q, Xg, _, refs = _gather([a, b], kp)
+    assert q.tolist() == [0, 2] and refs == [("pair", 1), ("pair", 1)] and len(Xg) == 2
+
+
+def test_far_landmarks_carry_their_stereo_depth_sigma():
+    """Landmarks of one fixture pair 25-60 m away: their sigma along the viewing ray is the stereo depth sigma
+    Z^2 / (f B) * sqrt(2) sigma_px (two independent x measurements make the disparity; metres at these ranges
+    with a 0.57 m baseline), and their true errors (ray cast into the scene) are inside 3 of those sigmas."""
+    from mri3d.landmarks import View, two_view_landmarks
+    from tests.synthetic import far_drive
+    from tests.synthetic.make_reloc_fixture import SEED
+    truth = json.loads((FAR_FIXTURE / "truth.json").read_text())
+    K, size, B = np.array(truth["K"]), tuple(truth["size_px"]), truth["baseline_m"]
+    T_left = np.array(truth["pairs"][0]["T_enu_from_left"])
+    T_right = T_left.copy()
+    T_right[:3, 3] += B * T_left[:3, 0]
+    imgs = [cv2.imread(str(FAR_FIXTURE / truth["pairs"][0][s]), cv2.IMREAD_GRAYSCALE) for s in ("left", "right")]
+    feats = [extract(i) for i in imgs]
+    found = two_view_landmarks(View(K, np.zeros(5), T_left, size), View(K, np.zeros(5), T_right, size), *feats, 1600)
+    ray = found.xyz_enu - T_left[:3, 3]
+    Z = ray @ T_left[:3, 2]
+    far = (Z > 25) & (Z < 60)
+    assert far.sum() > 30
+    u = ray[far] / np.linalg.norm(ray[far], axis=1, keepdims=True)
+    sigma_ray = np.sqrt(np.einsum("ni,nij,nj->n", u, found.covariance[far], u))
+    stereo = Z[far] ** 2 / (K[0, 0] * B) * np.sqrt(2) * found.sigma_px
+    assert np.allclose(sigma_ray / stereo, 1.0, atol=0.15)
+    assert np.all(sigma_ray[Z[far] > 40] > 0.5)                    # metre-level at 40-60 m
+    true_xyz, surface = far_drive.street(SEED).hit_points(K, T_left, feats[0][0][found.index_a[far]].astype(float))
+    ok = surface >= 0
+    along = np.einsum("ni,ni->n", found.xyz_enu[far][ok] - true_xyz[ok], u[ok])
+    print(f"{far.sum()} far landmarks, sigma {found.sigma_px:.2f} px, |error| / sigma along the ray: median "
+          f"{np.median(np.abs(along) / sigma_ray[ok]):.2f}")
+    assert np.mean(np.abs(along) < 3 * sigma_ray[ok]) > 0.95
+
+
+def test_a_wrong_stored_pose_declared_exact_is_refused_not_answered(tmp_path):
+    """The fixture with pair 2 stored 1 m east of where it was but declared exact (0.1 mm): the agreeing images'
+    own resections disagree beyond their covariances, so the answer is a refusal with the figures, not a pose
+    half a metre off with a millimetre sigma (the same photo with the right poses is answered: far_answers)."""
+    truth = json.loads((FAR_FIXTURE / "truth.json").read_text())
+    with Store(tmp_path / "db.sqlite") as store:
+        ingest(store, load_manifest(_far_manifest(tmp_path, truth, shift_pair=2, shift_m=(1.0, 0.0, 0.0))))
+        q = next(q for q in truth["queries"] if q["kind"] == "inside" and 2.0 < q["T_enu_from_cam"][0][3] < 4.5)
+        with pytest.raises(GeometryError, match="disagree beyond their covariance"):
+            relocalize(store, (FAR_FIXTURE / q["path"]).read_bytes(), camera={"K": truth["K"]})
