@@ -28,8 +28,10 @@ sigma mixed with a uniform blunder component 100 px wide (its weight fitted alon
 Report per set: fraction answered, blunder rate (|error| > 3 px) and > 1 px, coverage (fraction with
 |error| <= 1.96 sigma, 95 % expected), RMS(error / sigma) over all and over |error| <= 3 px. "before" is
 the matcher as it was (``git show 26f8836:mri3d/stereo_match.py``: min_score 0.8, max_ambiguity 0.9, no
-second-window or left-right check, sigma = hypot(5.4 sigma_noise, 0.18 px)); "after" the current defaults, with the
-shipped constants and with the constants fitted on each set in turn.
+second-window or left-right check, sigma = hypot(5.4 sigma_noise, 0.18 px)); "no_shift" the current code without
+the shifted-window (depth-edge) check; "after" the current defaults, with the shipped constants and with the
+constants fitted on each set in turn. The shifted-window threshold ``max_shift_curvature_px`` is chosen on
+Motorcycle alone: the sweep over it is written too (``shift_threshold_sweep_on_motorcycle``).
 
     python bench/calibrate_matcher.py [--points 1000] [--out bench/results/matcher_calibration.json]
                                       [--figure docs/matcher_calibration.png]
@@ -38,6 +40,7 @@ shipped constants and with the constants fitted on each set in turn.
 from __future__ import annotations
 
 import argparse
+import functools
 import hashlib
 import json
 import math
@@ -67,6 +70,7 @@ NAMES = ("scale", "floor_px")
 BLUNDER_PX = 3.0
 BLUNDER_SPAN_PX = 100.0    # width of the uniform blunder component of the likelihood fit
 MARGIN = 20
+SHIFT_SWEEP_PX = (None, 5.0, 4.0, 3.0, 2.5, 2.0)   # max_shift_curvature_px values tried on Motorcycle
 
 
 # ---- matching at sample pixels ------------------------------------------------------------
@@ -107,8 +111,9 @@ def match_many(left, right, uv: np.ndarray, max_disparity_px: float, matcher) ->
 
 
 def reason_key(reason: str) -> str:
-    for key in ("left-right inconsistent", "window sizes disagree", "ambiguous", "weak match", "too little texture",
-                "edge of the search range", "row band", "not a 2D maximum", "does not converge", "flat along"):
+    for key in ("near a depth edge", "left-right inconsistent", "window sizes disagree", "ambiguous", "weak match",
+                "too little texture", "edge of the search range",
+                "row band", "not a 2D maximum", "does not converge", "flat along"):
         if key in reason:
             return key
     return reason[:40]
@@ -331,12 +336,25 @@ def main() -> int:
             "synthetic": synthetic_set(args.points // 2, args.seed)}
     kar = karlsruhe_set(args.points, args.seed)
     runs = {}
-    for state, matcher in (("before", before_matcher()), ("after", stereo_match.match_point)):
+    no_shift = functools.partial(stereo_match.match_point, max_shift_curvature_px=None)
+    for state, matcher in (("before", before_matcher()), ("no_shift", no_shift), ("after", stereo_match.match_point)):
         runs[state] = {name: run_disparity_set(data, matcher) for name, data in sets.items()}
         runs[state]["karlsruhe_y"] = run_karlsruhe(kar, matcher)
         print(f"[calibrate] {state} matched in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
     fits = {name: fit_constants(runs["after"][name]) for name in ("motorcycle", "aloe")}
     shipped = (stereo_match.SIGMA_SCALE, stereo_match.SIGMA_FLOOR_PX)
+    # The shifted-window threshold, chosen on the fit set (Motorcycle) alone: the sweep behind the choice.
+    sweep = {}
+    for tau in SHIFT_SWEEP_PX:
+        if tau == stereo_match.MAX_SHIFT_CURVATURE_PX:
+            r = runs["after"]["motorcycle"]
+        else:
+            r = run_disparity_set(sets["motorcycle"], functools.partial(stereo_match.match_point,
+                                                                        max_shift_curvature_px=tau))
+        rep = report(r, shipped)
+        sweep[str(tau)] = {k: rep[k] for k in ("answered", "fraction_answered", "blunder_rate_over_3px",
+                                               "rate_over_1px", "coverage_1.96_sigma", "max_abs_error_px")}
+    print(f"[calibrate] threshold sweep done in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
     result = {
         "what": __doc__.split("\n\n")[0],
         "points_per_set": args.points, "seed": args.seed, "karlsruhe_source": kar["source"],
@@ -344,9 +362,17 @@ def main() -> int:
         "before": {"matcher": f"mri3d/stereo_match.py at git {BEFORE_COMMIT} (min_score 0.8, max_ambiguity 0.9, "
                               "no second-window or left-right check)", "constants": dict(zip(NAMES, BEFORE_CONSTANTS)),
                    "report": {name: report(r, BEFORE_CONSTANTS) for name, r in runs["before"].items()}},
+        "no_shift": {"matcher": "the current mri3d/stereo_match.py with max_shift_curvature_px=None (the second "
+                                "window and back-match of issue 10 part 2, no shifted windows)",
+                     "report": {name: report(r, shipped) for name, r in runs["no_shift"].items()}},
+        "shift_threshold_sweep_on_motorcycle": {"what": "max_shift_curvature_px (None: no shifted windows) on the fit "
+                                                        "set only, shipped sigma constants",
+                                                "shipped": stereo_match.MAX_SHIFT_CURVATURE_PX, "runs": sweep},
         "after": {"config": {"min_score": stereo_match.MIN_SCORE, "max_ambiguity": stereo_match.MAX_AMBIGUITY,
                              "check_window_px": stereo_match.CHECK_WINDOW_PX,
-                             "max_lr_diff_px": stereo_match.MAX_LR_DIFF_PX, "min_texture": stereo_match.MIN_TEXTURE},
+                             "max_lr_diff_px": stereo_match.MAX_LR_DIFF_PX, "min_texture": stereo_match.MIN_TEXTURE,
+                             "shift_window_px": stereo_match.SHIFT_WINDOW_PX, "shift_px": stereo_match.SHIFT_PX,
+                             "max_shift_curvature_px": stereo_match.MAX_SHIFT_CURVATURE_PX},
                   "shipped_constants": {**dict(zip(NAMES, shipped)), "fitted_on": args.ship},
                   "report_shipped": {name: report(r, shipped) for name, r in runs["after"].items()},
                   "fits": {f"fit_{a}": {"constants": dict(zip(NAMES, fits[a])),

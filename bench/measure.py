@@ -42,8 +42,9 @@ from mri3d.middlebury import R_ENU_FROM_CAM_NORTH, manifest_from_pair, read_pfm,
 
 MOTORCYCLE = ROOT / "fixtures" / "middlebury" / "motorcycle"
 CHI2_3_99 = 11.34
-REASONS = ("left-right inconsistent", "window sizes disagree", "ambiguous", "weak match", "too little texture",
-           "edge of the search range", "edge of the +-", "not a 2D maximum", "does not converge", "not inside")
+REASONS = ("near a depth edge", "left-right inconsistent", "window sizes disagree", "ambiguous", "weak match",
+           "too little texture", "edge of the search range",
+           "edge of the +-", "not a 2D maximum", "does not converge", "not inside")
 
 
 def reason_key(reason: str) -> str:

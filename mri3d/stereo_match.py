@@ -25,7 +25,9 @@ Method
    ``m = exp(-r^2 / (4 s^2))``. OpenCV weights the products by ``m^2`` (a
    Gaussian of sigma ``s = weight_sigma_px``, default ``window_px / 4``) and
    the means by ``m``; the score stays in [-1, 1] and invariant to gain and
-   offset. The weights tie the match to the window centre: at 711 random
+   offset. Against a flat (e.g. saturated) right window OpenCV returns NaN,
+   inf or huge finite values; such samples count as -1 (no match), in every
+   search below. The weights tie the match to the window centre: at 711 random
    non-occluded pixels of the Middlebury Motorcycle pair they cut the median
    disparity error of the accepted matches from 0.20 to 0.14 px and the share
    more than 1 px off from 11 % to 7 % (``weight_sigma_px=0`` gives the
@@ -67,23 +69,52 @@ rectified that well). Then, in this order:
   back along the left image's row over the same disparity range, lands more
   than ``max_lr_diff_px`` from the forward disparity (an occlusion, or a left
   point that only looks like the right one: its own conjugate is hidden);
+- near a depth edge (shifted windows, Fusiello, Roberto & Trucco 1997,
+  "Efficient stereo with multiple windowing", CVPR; Kang, Szeliski & Chai
+  2001, "Handling occlusions in dense multi-view stereo", CVPR):
+  ``shift_window_px`` x ``shift_window_px`` windows (default 9, same relative
+  Gaussian weight) centred ``shift_px`` (4) px from the pixel, both ways along
+  u, v and the two diagonals, the pixel still inside each, are matched over
+  the same strip. On a smooth surface, slanted or not, two opposite windows'
+  disparities d+ and d- and the match's d0 lie on a line: d+ + d- - 2 d0 ~ 0.
+  Near a depth edge the windows that reach across it find the other surface
+  and those that stay on one side find that side's disparity, so the second
+  difference is about the disparity step. A line whose two windows both
+  determine their own disparity (textured, peak >= ``min_score``, not on the
+  range or band edge, not ambiguous; otherwise the line abstains) and whose
+  |second difference| exceeds ``max_shift_curvature_px`` (3 px) refuses the
+  match: the windows around the pixel do not determine its disparity. This
+  is what catches "fattening": a background pixel within ~4 px of a strongly
+  textured foreground, whose centred windows (15 x 15 and 9 x 9) and
+  back-match all agree on the foreground's disparity. It refuses correct
+  pixels next to depth edges too (on either side: windows alone cannot tell
+  which side the pixel is on);
 - the peak is not a proper 2D maximum (H not negative definite, or the fit
   leaves the 3 x 3 cell: a linear feature whose position along itself is
   undetermined), or the subpixel refinement does not converge.
 
-The two consistency checks are what allow the looser ``min_score`` (0.7,
-was 0.8), ``max_ambiguity`` (0.97, was 0.9) and ``min_texture`` (2, was 4)
+The consistency checks are what allow the looser ``min_score`` (0.7, was
+0.8), ``max_ambiguity`` (0.97, was 0.9) and ``min_texture`` (2, was 4)
 defaults. Measured by bench/calibrate_matcher.py at 1000 seeded random
-pixels each (results in bench/results/matcher_calibration.json): Middlebury
-Motorcycle answered 49 % -> 65 %, blunders (> 3 px) 3.3 % -> 2.8 % of the
-answers; Middlebury Aloe 52 % -> 62 %, blunders 1.0 % -> 0.3 %; the real
-Karlsruhe drive 36 % -> 42 %. The checks do not catch every depth-edge
-blunder: where the whole window is dominated by a strongly textured
-foreground ("fattening", the pixel within ~4 px of the edge on the faint
-side) both windows and the back-match agree on the wrong disparity.
+pixels each (results in bench/results/matcher_calibration.json), before the
+consistency checks (git 26f8836) -> second window and back-match -> and the
+shifted windows (now): Middlebury Motorcycle answered 49 % -> 65 % -> 60 %,
+blunders (> 3 px) 3.3 % -> 2.8 % -> 1.2 % of the answers, > 1 px 7.6 % ->
+7.2 % -> 4.8 %; Middlebury Aloe (held out) 52 % -> 62 % -> 57 %, blunders
+1.0 % -> 0.3 % -> 0; the real Karlsruhe drive (held out) 36 % -> 42 % ->
+36 %. ``max_shift_curvature_px`` was chosen on Motorcycle alone (the sweep
+is in the results: 5, 4, 3, 2.5, 2 px give blunder rates 1.8, 1.6, 1.2,
+1.2, 1.0 % at 61.5, 61.2, 59.8, 59.2, 58.1 % answered; 3 px is the last
+step that pays). What still passes: a pixel 0-1 px from the edge, where
+every window that contains the pixel also contains the foreground's
+intensity edge and all of them agree on the foreground (Motorcycle (564,
+227), 31.6 px off); a pixel whose background-side window is too weak to
+speak (abstains); thin structures narrower than the shift. 
 ``Match.disagreement_px`` (the larger of the second window's and the
-back-match's disparity differences, integer peak + parabola) flags the
-borderline cases; it does not enter ``sigma_px``.
+back-match's disparity differences, integer peak + parabola) and
+``Match.shift_curvature_px`` (the largest |second difference| of the
+shifted windows) flag the borderline cases; they do not enter
+``sigma_px``.
 
 Precision: ``Match.sigma_px``
 -----------------------------
@@ -120,18 +151,20 @@ with both constants fitted out of sample by bench/calibrate_matcher.py:
 maximum likelihood of a Gaussian of this sigma plus a uniform blunder
 component, on 1000 seeded random non-occluded pixels of the Middlebury 2014
 Motorcycle pair (quarter size; search range of a point 1 m away, as the
-measurement service uses), and reported on the pairs not used to fit. On
-Middlebury 2006 Aloe (full size, integer GT: its rounding, 1/12 px^2, added
-to sigma^2) 96.0 % of the answers are within 1.96 sigma_px and the RMS of
-error / sigma is 1.01 for |error| <= 3 px; the reverse fit (on Aloe: 4.2,
-0.26 px) gives 90.1 % on Motorcycle, whose 2.8 % blunders and 4.4 % 1-3 px
-errors at depth edges no sigma model of the match itself predicts (in-sample
-88.8 %). On rendered street scenes with blur and noise sigma_px is
-conservative (99.4 % within 1.96 sigma, RMS 0.44); on the real Karlsruhe
-drive the y-parallax about each pair's median, with sigma_px as its sigma,
-gives 97.1 %. ``sigma_px`` describes correct matches; blunders are what the
-refusals are for. Treat the constants as a calibration to be redone for a
-very different camera.
+measurement service uses), and reported on the pairs not used to fit
+(fitted before the shifted windows; refitted with them the same way: 5.85,
+0.102 px, within 3 %, so left as they are). On Middlebury 2006 Aloe (full
+size, integer GT: its rounding, 1/12 px^2, added to sigma^2) 96.0 % of the
+answers are within 1.96 sigma_px and the RMS of error / sigma is 1.02 for
+|error| <= 3 px; the reverse fit (on Aloe: 4.2, 0.26 px) gives 92.3 % on
+Motorcycle, whose remaining 1.2 % blunders and 3.7 % 1-3 px errors at depth
+edges no sigma model of the match itself predicts (in-sample 90.3 %, 88.8 %
+without the shifted windows). On rendered street scenes with blur and noise
+sigma_px is conservative (99.7 % within 1.96 sigma, RMS 0.42); on the real
+Karlsruhe drive the y-parallax about each pair's median, with sigma_px as
+its sigma, gives 97.2 %. ``sigma_px`` describes correct matches; blunders
+are what the refusals are for. Treat the constants as a calibration to be
+redone for a very different camera.
 """
 
 from __future__ import annotations
@@ -166,6 +199,16 @@ CHECK_WINDOW_PX = 9
 MAX_LR_DIFF_PX = 1.0
 """Default largest difference of the right-to-left back-match's disparity from the match's (pixels)."""
 
+SHIFT_WINDOW_PX = 9
+"""Default side of the shifted windows of the depth-edge check (pixels; odd)."""
+
+SHIFT_PX = 4
+"""Default shift of the shifted windows' centres from the pixel, pixels (the pixel stays inside each window)."""
+
+MAX_SHIFT_CURVATURE_PX = 3.0
+"""Default largest second difference of the shifted windows' disparities across the pixel (pixels; chosen on
+Motorcycle by bench/calibrate_matcher.py)."""
+
 REFINE_ITERATIONS = 5
 """At most this many Newton steps of the subpixel peak on resampled right windows (0: none)."""
 
@@ -187,6 +230,7 @@ class Match:
     sigma_px: float             # predicted 1-sigma of the match position along the epipolar line (pixels)
     sigma_noise_px: float = float("nan")  # the white-noise (Forstner) part alone, before SIGMA_SCALE and the floor
     disagreement_px: float = 0.0  # largest |disparity difference| of the second window and the back-match (pixels)
+    shift_curvature_px: float = 0.0  # largest |second difference| of the shifted windows' disparities (pixels)
 
 
 # ---- input checks -------------------------------------------------------------------------
@@ -245,7 +289,9 @@ def gaussian_mask(window_px: int, weight_sigma_px: float) -> np.ndarray | None:
 
 def match_point(left_rect, right_rect, uv_left_rect, window_px=15, min_disparity_px=0.0, max_disparity_px=None,
                 band_px=2, min_score=MIN_SCORE, max_ambiguity=MAX_AMBIGUITY, min_texture=MIN_TEXTURE,
-                weight_sigma_px=None, check_window_px=CHECK_WINDOW_PX, max_lr_diff_px=MAX_LR_DIFF_PX) -> Match:
+                weight_sigma_px=None, check_window_px=CHECK_WINDOW_PX, max_lr_diff_px=MAX_LR_DIFF_PX,
+                shift_window_px=SHIFT_WINDOW_PX, shift_px=SHIFT_PX,
+                max_shift_curvature_px=MAX_SHIFT_CURVATURE_PX) -> Match:
     """Find the conjugate of the left rectified pixel ``uv_left_rect`` (u, v) in the right rectified image.
 
     ``window_px``: odd side of the correlation window. Disparities searched:
@@ -258,8 +304,11 @@ def match_point(left_rect, right_rect, uv_left_rect, window_px=15, min_disparity
     window whose best match must agree with the main one within 1 px
     (``None``: no check). ``max_lr_diff_px``: largest disparity difference,
     pixels, between the match and its right-to-left back-match (``None``: no
-    check). See the module docstring for the method, the refusals and
-    ``sigma_px``.
+    check). ``shift_window_px`` x ``shift_window_px`` windows whose centres are
+    shifted by ``shift_px`` (u, v and diagonals, both ways) from the pixel are
+    matched too; the second difference of their disparities across the pixel
+    must stay within ``max_shift_curvature_px`` (``None``: no check). See the
+    module docstring for the method, the refusals and ``sigma_px``.
 
     Raises ``InputError`` for unusable arguments and ``GeometryError`` for a
     match that cannot be trusted.
@@ -300,6 +349,17 @@ def match_point(left_rect, right_rect, uv_left_rect, window_px=15, min_disparity
         max_lr_diff_px = _finite_number(max_lr_diff_px, "max_lr_diff_px")
         if max_lr_diff_px <= 0:
             raise InputError("must be > 0 (None: no left-right check)", "max_lr_diff_px")
+    if max_shift_curvature_px is not None:
+        max_shift_curvature_px = _finite_number(max_shift_curvature_px, "max_shift_curvature_px")
+        if max_shift_curvature_px <= 0:
+            raise InputError("must be > 0 (None: no shifted-window check)", "max_shift_curvature_px")
+        shift_window_px = _check_int(shift_window_px, "shift_window_px", 3)
+        if shift_window_px % 2 == 0:
+            raise InputError("must be odd", "shift_window_px")
+        shift_px = _check_int(shift_px, "shift_px", 1)
+        if shift_px > shift_window_px // 2:
+            raise InputError(f"must be <= {shift_window_px // 2} (half the shifted window: the pixel stays inside it)",
+                             "shift_px")
     if weight_sigma_px is None:
         weight_sigma_px = window_px / 4.0
     weight_sigma_px = _finite_number(weight_sigma_px, "weight_sigma_px")
@@ -337,8 +397,7 @@ def match_point(left_rect, right_rect, uv_left_rect, window_px=15, min_disparity
     strip = _gray(right[rmin - hw:rmax + hw + 1, cmin - hw:cmax + hw + 1])
     if not np.all(np.isfinite(strip)):
         raise InputError("has non-finite values in the search strip", "right_rect")
-    ncc = cv2.matchTemplate(strip, template, cv2.TM_CCOEFF_NORMED, mask=mask).astype(np.float64)
-    ncc = np.clip(np.nan_to_num(ncc, nan=-1.0, posinf=-1.0, neginf=-1.0), -1.0, 1.0)
+    ncc = _valid_ncc(cv2.matchTemplate(strip, template, cv2.TM_CCOEFF_NORMED, mask=mask))
     n_rows, n_cols = ncc.shape
     # Candidates: the rows strictly inside the band (a peak on its edge rows may lie beyond them).
     top = 1 if n_rows >= 3 else 0
@@ -374,6 +433,11 @@ def match_point(left_rect, right_rect, uv_left_rect, window_px=15, min_disparity
         d_back = _check_left_right(left, right, (cmin + j, rmin + i), d_forward, (d_lo, d_hi), window_px, band_px,
                                    mask, max_lr_diff_px)
         disagreement = max(disagreement, abs(d_back - d_forward))
+    curvature = 0.0
+    if max_shift_curvature_px is not None:
+        curvature = _check_shifted_windows(left, right, (u0, v0), d_forward, (d_lo, d_hi), band_px, shift_window_px,
+                                           shift_px, weight_sigma_px / window_px, max_shift_curvature_px, min_score,
+                                           max_ambiguity, min_texture)
 
     # Subpixel peak: the quadratic through the matchTemplate samples, then refined on resampled windows.
     two_d = n_rows >= 3
@@ -412,7 +476,7 @@ def match_point(left_rect, right_rect, uv_left_rect, window_px=15, min_disparity
     v_r = y + (v - v0)
     return Match(uv_right_rect=np.array([u_r, v_r]), disparity_px=float(u - u_r), y_parallax_px=float(v - v_r),
                  score=rho, second_score=second, sigma_px=sigma, sigma_noise_px=sigma_noise,
-                 disagreement_px=disagreement)
+                 disagreement_px=disagreement, shift_curvature_px=curvature)
 
 
 # ---- consistency checks -------------------------------------------------------------------
@@ -463,8 +527,7 @@ def _check_second_window(strip: np.ndarray, template: np.ndarray, ncc: np.ndarra
     small = np.ascontiguousarray(template[margin:margin + small_px, margin:margin + small_px])
     sub = np.ascontiguousarray(strip[margin:strip.shape[0] - margin, margin:strip.shape[1] - margin])
     weights = gaussian_mask(small_px, weight_ratio * small_px) if weight_ratio > 0 else None
-    ncc_small = cv2.matchTemplate(sub, small, cv2.TM_CCOEFF_NORMED, mask=weights).astype(np.float64)
-    ncc_small = np.nan_to_num(ncc_small, nan=-1.0, posinf=-1.0, neginf=-1.0)
+    ncc_small = _valid_ncc(cv2.matchTemplate(sub, small, cv2.TM_CCOEFF_NORMED, mask=weights))
     i2, j2 = (int(k) for k in np.unravel_index(int(np.argmax(ncc_small)), ncc_small.shape))
     i, j = peak
     if abs(j2 - j) > 1 or abs(i2 - i) > 1:
@@ -494,8 +557,7 @@ def _check_left_right(left: np.ndarray, right: np.ndarray, cr: tuple[int, int], 
     if cmax - cmin < 2 or rmin > rmax:
         return d_forward  # no room to search back (the forward peak is then at the image border: refused earlier)
     strip = _gray(left[rmin - hw:rmax + hw + 1, cmin - hw:cmax + hw + 1])
-    ncc = cv2.matchTemplate(strip, back_template, cv2.TM_CCOEFF_NORMED, mask=mask).astype(np.float64)
-    profile = np.nan_to_num(ncc, nan=-1.0, posinf=-1.0, neginf=-1.0).max(axis=0)
+    profile = _valid_ncc(cv2.matchTemplate(strip, back_template, cv2.TM_CCOEFF_NORMED, mask=mask)).max(axis=0)
     jb = int(np.argmax(profile))
     d_back = cmin + jb + _parabola_offset(profile, jb) - c
     if abs(d_back - d_forward) > max_diff_px:
@@ -506,7 +568,101 @@ def _check_left_right(left: np.ndarray, right: np.ndarray, cr: tuple[int, int], 
     return d_back
 
 
+SHIFT_DIRECTIONS = ((1, 0), (0, 1), (1, 1), (1, -1))
+"""Lines through the pixel along which the shifted windows are placed (u, v), both ways."""
+
+
+def _shifted_window_disparity(left: np.ndarray, right: np.ndarray, uc: int, vc: int, d_range: tuple[int, int],
+                              band_px: int, size: int, weights, min_score: float, max_ambiguity: float,
+                              min_texture: float) -> float | None:
+    """Disparity (integer peak + parabola) of the ``size`` x ``size`` left window centred on (uc, vc), or None.
+
+    None (the window abstains) when the window is not inside the left image, its strip has no room, it has
+    too little texture, its peak is weak (< ``min_score``), on the edge of the search range or of the row
+    band, or ambiguous (second peak / best > ``max_ambiguity``): only a window that determines its own
+    disparity may speak against the match.
+    """
+    hw = size // 2
+    hL, wL = left.shape[:2]
+    hR, wR = right.shape[:2]
+    if uc - hw < 0 or uc + hw > wL - 1 or vc - hw < 0 or vc + hw > hL - 1:
+        return None
+    template = _gray(left[vc - hw:vc + hw + 1, uc - hw:uc + hw + 1])
+    w = np.ones_like(template) if weights is None else weights.astype(np.float32) ** 2
+    mean = float((w * template).sum() / w.sum())
+    if math.sqrt(float((w * (template - mean) ** 2).sum() / w.sum())) < min_texture:
+        return None
+    cmin, cmax = max(uc - d_range[1], hw), min(uc - d_range[0], wR - 1 - hw)
+    rmin, rmax = max(vc - band_px, hw), min(vc + band_px, hR - 1 - hw)
+    if cmax - cmin < 2 or rmin > rmax:
+        return None
+    strip = _gray(right[rmin - hw:rmax + hw + 1, cmin - hw:cmax + hw + 1])
+    ncc = _valid_ncc(cv2.matchTemplate(strip, template, cv2.TM_CCOEFF_NORMED, mask=weights))
+    top = 1 if ncc.shape[0] >= 3 else 0
+    inner = ncc[top:ncc.shape[0] - top]
+    i, j = (int(k) for k in np.unravel_index(int(np.argmax(inner)), inner.shape))
+    score = float(inner[i, j])
+    if score < min_score or j == 0 or j == inner.shape[1] - 1:
+        return None
+    if top and ((i == 0 and ncc[0, j - 1:j + 2].max() > score) or (i == inner.shape[0] - 1 and
+                                                                   ncc[-1, j - 1:j + 2].max() > score)):
+        return None
+    profile = inner.max(axis=0)
+    try:
+        _check_ambiguity(profile, j, score, 0, max_ambiguity)
+    except GeometryError:
+        return None
+    return uc - (cmin + j + _parabola_offset(profile, j))
+
+
+def _check_shifted_windows(left: np.ndarray, right: np.ndarray, uv0: tuple[int, int], d_forward: float,
+                           d_range: tuple[int, int], band_px: int, size: int, shift: int, weight_ratio: float,
+                           max_px: float, min_score: float, max_ambiguity: float, min_texture: float) -> float:
+    """Refuse a pixel whose disparity the windows around it do not determine (near a depth edge).
+
+    Windows of ``size`` x ``size`` px centred ``shift`` px from the pixel, both ways along u, v and the
+    diagonals, are matched over the same disparities and rows (Fusiello, Roberto & Trucco 1997; Kang,
+    Szeliski & Chai 2001: shiftable windows). On a smooth surface, slanted or not, the disparities
+    d+ and d- of two opposite windows and the match's d0 lie on a line: d+ + d- - 2 d0 ~ 0. Near a
+    depth edge the windows reaching across it find the other surface, and a window whose centre stays on
+    the pixel's own side finds that side's disparity, so the second difference is about the disparity
+    step. A line whose two windows both determine their disparity (see
+    :func:`_shifted_window_disparity`) and whose second difference exceeds ``max_px`` refuses the match.
+    Returns the largest |second difference| of the lines that could be tested (0 if none).
+    """
+    u0, v0 = uv0
+    weights = gaussian_mask(size, weight_ratio * size) if weight_ratio > 0 else None
+    worst = 0.0
+    for a, b in SHIFT_DIRECTIONS:
+        ends = [_shifted_window_disparity(left, right, u0 + sign * shift * a, v0 + sign * shift * b, d_range, band_px,
+                                          size, weights, min_score, max_ambiguity, min_texture) for sign in (1, -1)]
+        if ends[0] is None or ends[1] is None:
+            continue
+        second = ends[0] + ends[1] - 2.0 * d_forward
+        if abs(second) > max_px:
+            lo, hi = min(ends + [d_forward]), max(ends + [d_forward])
+            raise GeometryError(f"near a depth edge: {size} x {size} px windows shifted by +-({shift * a}, "
+                                f"{shift * b}) px find disparities {ends[0]:.1f} and {ends[1]:.1f} px, the match "
+                                f"{d_forward:.1f} px ({lo:.1f}..{hi:.1f} px; second difference {second:+.1f} px, "
+                                f"|.| > max_shift_curvature_px {max_px:g}): the pixel's disparity is not determined "
+                                "by the windows", FIELD)
+        worst = max(worst, abs(second))
+    return worst
+
+
 # ---- helpers ------------------------------------------------------------------------------
+
+
+def _valid_ncc(ncc: np.ndarray) -> np.ndarray:
+    """float64 NCC samples with the invalid ones set to -1.
+
+    Against a flat (e.g. saturated) right window OpenCV's masked ``TM_CCOEFF_NORMED`` divides by ~0 and
+    returns NaN, inf or huge finite values (1e308): none is a match. Samples a rounding error above 1 are
+    clipped to 1.
+    """
+    ncc = ncc.astype(np.float64)
+    ncc[~(np.abs(ncc) <= 1.0 + 1e-4)] = -1.0
+    return np.clip(ncc, -1.0, 1.0)
 
 
 def _quadratic_peak(f: np.ndarray, score: float) -> tuple[np.ndarray, float, float]:
@@ -569,4 +725,4 @@ def _ncc_around(resampler: _Resampler, template: np.ndarray, mask, x: float, y: 
         for b, du in enumerate((-h, 0.0, h)):
             patch = resampler.patch(x + du, y + dv, hw)
             f[a, b] = float(cv2.matchTemplate(patch, template, cv2.TM_CCOEFF_NORMED, mask=mask)[0, 0])
-    return np.clip(np.nan_to_num(f, nan=-1.0), -1.0, 1.0)
+    return _valid_ncc(f)

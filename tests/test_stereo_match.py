@@ -167,14 +167,16 @@ def test_middlebury_disparity_accuracy(motorcycle_run):
     print(f"\nMotorcycle: {len(err)} matched of {n}; within 0.5 px {within_half:.3f}, within 1 px {within_one:.3f}, "
           f"median |error| {median:.3f} px, signed median {np.median(r['err']):+.3f} px; refused {refusal_rate:.3f}: "
           f"{reasons}")
-    # This seeded sample gives 0.935 within 1 px and 33 % refused (before the second-window and left-right
-    # checks, with min_score 0.8 and max_ambiguity 0.9: 0.915 and 45 %). The blunders are where the window
+    # This seeded sample gives 0.942 within 1 px, 2 answers > 3 px off and 42 % refused; without the shifted
+    # windows (max_shift_curvature_px=None) 0.908, 7 and 38 %; before the second-window and left-right checks,
+    # with min_score 0.8 and max_ambiguity 0.9: 0.915 and 45 % refused. The blunders are where the window
     # straddles a depth edge.
-    assert within_one >= 0.85
+    assert within_one >= 0.925
+    assert np.sum(err > 3) <= 3
     assert within_half >= 0.72
     assert median < 0.2
     assert abs(np.median(r["err"])) < 0.08     # other seeds: +0.02 .. +0.07 px (GT or method: below sigma / 3)
-    assert refusal_rate < 0.4
+    assert refusal_rate < 0.45
     assert np.all(r["score"] >= stereo_match.MIN_SCORE)
     assert np.all(r["second"] / r["score"] <= stereo_match.MAX_AMBIGUITY)
 
@@ -576,7 +578,8 @@ def test_chessboard_stereo_rig_rectifies_to_equal_rows():
 
 def old_behaviour(**kwargs) -> dict:
     """The matcher's settings before the consistency checks (issue 10): checks off, old thresholds."""
-    return {"min_score": 0.8, "max_ambiguity": 0.9, "check_window_px": None, "max_lr_diff_px": None, **kwargs}
+    return {"min_score": 0.8, "max_ambiguity": 0.9, "check_window_px": None, "max_lr_diff_px": None,
+            "max_shift_curvature_px": None, **kwargs}
 
 
 # (u, v) on Motorcycle where the window straddles a depth edge (GT disparities 31.6-45.9, 33.2-50.4 and
@@ -734,3 +737,128 @@ def test_synthetic_step_edge_sigma_and_blunders():
     far = dist > 7
     assert np.mean(np.abs(err[far]) <= 1.96 * sigma[far]) >= 0.95
     assert np.mean(np.abs(err) <= 1.96 * sigma) >= 0.9
+
+
+# ---- shifted windows: depth-edge "fattening" --------------------------------------------------
+
+
+def without_shifted_windows(**kwargs) -> dict:
+    """The matcher as the colleague's version (issue 10 part 2) left it: every check but the shifted windows."""
+    return {"max_shift_curvature_px": None, **kwargs}
+
+
+# Motorcycle pixels (found at the 1000 seeded pixels of bench/calibrate_matcher.py, seed 1) where the 15 x 15
+# window, the 9 x 9 window and the back-match all agree on a wrong disparity: GT error 4.7-32 px, > 5 sigma.
+MOTORCYCLE_FATTENING = [(460, 350), (654, 318), (54, 111), (267, 103), (192, 159), (273, 370), (335, 405)]
+
+
+@pytest.mark.parametrize("uv", MOTORCYCLE_FATTENING)
+def test_fattening_blunder_on_motorcycle_is_refused(motorcycle, uv):
+    mb = motorcycle
+    u, v = uv
+    ndisp = mb["calib"]["ndisp"]
+    window_gt = mb["d"][v - 7:v + 8, u - 7:u + 8]
+    assert mb["mask"][v, u] == 255 and np.isfinite(mb["d"][v, u])        # visible in both images
+    assert np.nanmax(window_gt) - mb["d"][v, u] > 3                      # a nearer surface inside the window
+    old = match_point(mb["left"], mb["right"], uv, max_disparity_px=ndisp, **without_shifted_windows())
+    error = old.disparity_px - mb["d"][v, u]
+    assert error > 3 and error > 5 * old.sigma_px                         # it passed every other check, wrong
+    # ... with the disparity of a nearer surface inside the window (fattening), not a random one
+    assert np.nanmin(np.abs(window_gt - old.disparity_px)) < 1.0 and old.disparity_px > mb["d"][v, u]
+    reason = refusal(mb["left"], mb["right"], uv, max_disparity_px=ndisp)
+    assert "near a depth edge" in reason and "9 x 9 px windows shifted by" in reason
+
+
+def test_shifted_windows_on_a_synthetic_depth_edge():
+    """Known truth: background pixels 0-3 px beside a strongly textured foreground get the foreground's disparity
+    from every other check; the shifted windows refuse them, and answer the pixels away from the edge."""
+    left, right, truth, hidden, edge_distance = step_edge_pair()
+    ndisp = 60
+    near_bg = [(u, v) for u in range(320, 324) for v in range(20, 180, 8)]     # background, right of the slab
+    assert np.all(truth[[u for u, _ in near_bg]] == 10) and not hidden[320:324].any()
+    fattened, refused_reasons, new_answers = 0, [], []
+    for u, v in near_bg:
+        try:
+            old = match_point(left, right, (u, v), max_disparity_px=ndisp, **without_shifted_windows())
+        except GeometryError:
+            old = None
+        if old is not None and abs(old.disparity_px - truth[u]) > 3:
+            assert old.disparity_px == pytest.approx(30, abs=1.5)           # the foreground's disparity
+            assert abs(old.disparity_px - truth[u]) > 5 * old.sigma_px
+            fattened += 1
+            refused_reasons.append(refusal(left, right, (u, v), max_disparity_px=ndisp))
+        else:
+            try:
+                new_answers.append(match_point(left, right, (u, v), max_disparity_px=ndisp).disparity_px - truth[u])
+            except GeometryError:
+                pass
+    print(f"\nsynthetic edge: {fattened} of {len(near_bg)} background pixels 0-3 px from the edge got the "
+          f"foreground's disparity without the shifted windows; now refused: {len(refused_reasons)}; other answers "
+          f"there: {len(new_answers)}")
+    assert fattened >= 30                                      # the defect is there without the check (40 of 80)
+    assert all("near a depth edge" in r for r in refused_reasons)
+    assert np.all(np.abs(new_answers) <= 1)                    # nothing answered near the edge is a blunder
+    # away from the edges (>= 9 px: no shifted window reaches across) the pixels are answered, and right
+    rng = np.random.default_rng(8)
+    far = [(int(u), int(rng.integers(20, 180))) for u in rng.integers(60, 430, 300)
+           if edge_distance[u] >= 9 and not hidden[u]][:60]
+    errors, far_reasons, old_answered = [], [], 0
+    for u, v in far:
+        try:
+            match_point(left, right, (u, v), max_disparity_px=ndisp, **without_shifted_windows())
+            old_answered += 1
+        except GeometryError:
+            pass
+        try:
+            errors.append(match_point(left, right, (u, v), max_disparity_px=ndisp).disparity_px - truth[u])
+        except GeometryError as exc:
+            far_reasons.append(exc.reason)
+    assert len(far) >= 50 and len(errors) >= 0.8 * len(far)
+    assert len(errors) == old_answered                         # the shifted windows refuse nothing there
+    assert not any("near a depth edge" in r for r in far_reasons)
+    assert np.all(np.abs(errors) < 1)
+
+
+def test_shifted_windows_accept_a_slanted_surface():
+    """A plane whose disparity changes by 0.35 px per row (a road seen from a car): the shifted windows' second
+    difference is ~0 (up to the match noise of a sheared window), so the slant alone is not refused."""
+    rng = np.random.default_rng(17)
+    h, w = 240, 400
+    tex = band_limited_texture(rng, (h, w + 120))
+    vv, uu = np.mgrid[0:h, 0:w].astype(np.float32)
+    disparity = (10.0 + 0.35 * vv).astype(np.float32)                    # 10 .. 94 px down the image
+    left = tex[:, 60:60 + w].astype(np.float32)
+    # right(u - d(v), v) = left(u, v): right(x, v) = tex(x + d(v) + 60, v)
+    right = cv2.remap(tex.astype(np.float32), uu + disparity + 60, vv, cv2.INTER_CUBIC)
+    curvatures, spreads, same = [], [], 0
+    for v in range(40, 200, 20):
+        for u in range(150, 380, 40):
+            try:
+                old = match_point(left, right, (u, v), max_disparity_px=120, **without_shifted_windows())
+            except GeometryError:
+                old = None
+            try:
+                m = match_point(left, right, (u, v), max_disparity_px=120)
+            except GeometryError as exc:
+                assert "near a depth edge" not in exc.reason
+                same += old is None
+                continue
+            same += old is not None
+            curvatures.append(m.shift_curvature_px)
+            # the windows +-4 rows away see disparities 2.8 px apart; their second difference is ~0
+            spreads.append(abs(m.disparity_px - (10.0 + 0.35 * v)))
+    print(f"\nslanted plane: {len(curvatures)} answers of 48, largest second difference {max(curvatures):.2f} px, "
+          f"|error| median {np.median(spreads):.2f} px")
+    assert same == 48 and len(curvatures) >= 40            # no answer lost to the shifted windows
+    assert np.median(curvatures) < 1.0 and max(curvatures) < stereo_match.MAX_SHIFT_CURVATURE_PX
+
+
+def test_shifted_window_arguments():
+    img = band_limited_texture(np.random.default_rng(9))
+    for kwargs, field in (({"max_shift_curvature_px": 0}, "max_shift_curvature_px"),
+                          ({"max_shift_curvature_px": "x"}, "max_shift_curvature_px"),
+                          ({"shift_window_px": 8}, "shift_window_px"), ({"shift_px": 5}, "shift_px"),
+                          ({"shift_px": 0}, "shift_px")):
+        with pytest.raises(InputError) as info:
+            match_point(img, img, (200, 120), **kwargs)
+        assert info.value.field == field
