@@ -104,6 +104,20 @@ def test_refusals_are_problems(client, body, status, field):
         assert r.get_json()["field"] == field
 
 
+def test_a_click_on_a_road_sign(client):
+    """The parking sign in frame 2 (pair 3), about 10 px wide 33 m ahead, before the facade 100 m behind it.
+
+    Its centre is answered (disparity ~12 px; the facade's ~2 px); a click on its rim, where every
+    window also holds the facade, is refused as a depth edge rather than answered with either depth.
+    """
+    r = post(client, "point", {"pair_id": 3, "left_px": [848.0, 92.0]})
+    assert r.status_code == 200, r.get_json()
+    p = r.get_json()
+    assert 28.0 < min(p["range_m"]) < 38.0 and 10.0 < 848.0 - p["right_px"][0] < 14.0
+    rim = post(client, "point", {"pair_id": 3, "left_px": [850.0, 100.0]})
+    assert rim.status_code == 422 and "depth edge" in rim.get_json()["detail"]
+
+
 def test_openapi_lists_the_measurement_routes(client):
     paths = client.get("/api/v1/openapi.json").get_json()["paths"]
     for route in ("point", "points", "distance", "polygon"):
