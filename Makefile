@@ -28,13 +28,29 @@ demo: demo-data
 test: $(BIN)/mri3d
 	$(BIN)/python -m pytest -q
 
+# make bench: every benchmark, each writing its JSON to bench/results/ (overwritten, never merged). It runs
+# from a fresh clone: a section that needs ../shared/data or pycolmap says so and is skipped; a script that
+# fails does not stop the others, and the target fails at the end naming it. Options per script, e.g.
+#   make bench RELOCALIZE_ARGS="--sizes 10,100,1000" INGEST_ARGS="--pairs 20 --repeat 1"
+BENCH_SCRIPTS ?= ingest measure terrain relocalize relocalize_eval relocalize_far calibrate_matcher
+
 bench: $(BIN)/mri3d
-	$(BIN)/python -m pip install --quiet -e '.[test,bench]'
-	$(BIN)/python bench/ingest.py
-	$(BIN)/python bench/measure.py
-	$(BIN)/python bench/terrain.py
-	$(BIN)/python bench/relocalize.py
-	$(BIN)/python bench/relocalize_eval.py
+	@echo "bench: installing the bench extra (pycolmap)"
+	@$(BIN)/python -m pip install --quiet -e '.[test,bench]' || \
+	  echo "bench: could not install the bench extra (pycolmap): the COLMAP comparison will be skipped"
+	@failed=""; for s in $(BENCH_SCRIPTS); do \
+	  if [ ! -f bench/$$s.py ]; then echo "bench: bench/$$s.py is not in this checkout: skipped"; continue; fi; \
+	  case $$s in \
+	    ingest) args="$(INGEST_ARGS)";; measure) args="$(MEASURE_ARGS)";; terrain) args="$(TERRAIN_ARGS)";; \
+	    relocalize) args="$(RELOCALIZE_ARGS)";; relocalize_eval) args="$(RELOCALIZE_EVAL_ARGS)";; \
+	    relocalize_far) args="$(RELOCALIZE_FAR_ARGS)";; calibrate_matcher) args="$(CALIBRATE_MATCHER_ARGS)";; \
+	    *) args="";; \
+	  esac; \
+	  echo "== bench/$$s.py $$args"; \
+	  nice $(BIN)/python bench/$$s.py $$args || { echo "bench: bench/$$s.py FAILED"; failed="$$failed $$s"; }; \
+	done; \
+	if [ -n "$$failed" ]; then echo "bench: failed:$$failed (the other results are in bench/results/)"; exit 1; fi; \
+	echo "bench: done; results in bench/results/"
 
 clean:
 	rm -rf demo $(VENV) .pytest_cache .hypothesis

@@ -46,13 +46,15 @@ Conventions:
 
 Leave-one-out test on Strecha fountain-P11 (store the other images, localise the left-out one):
 
-    python bench/colmap_peer.py --strecha DIR --queries 0,5,10 --out /tmp/colmap_peer/strecha.json
+    python bench/colmap_peer.py [--strecha DIR] [--queries 0,5,10] [--out bench/results/colmap_peer.json]
+
+(a diagnostic of the peer alone; ``make bench`` runs it through bench/relocalize.py). Without pycolmap, or
+without the Strecha data (../shared/data), it says so and exits 0.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import shutil
 import sys
@@ -60,7 +62,15 @@ import time
 from pathlib import Path
 
 import numpy as np
-import pycolmap
+
+try:
+    import pycolmap
+except ImportError:  # optional (the `bench` extra): main() says so; relocalize.py checks before importing us
+    pycolmap = None
+
+ROOT = Path(__file__).resolve().parents[1]
+STRECHA_DEFAULT = (ROOT.parent / "shared" / "data" / "strecha_fountain_P11" / "Benchmarking_Camera_Calibration_2008"
+                   / "fountain-P11")
 
 
 def _colmap_params(K) -> list[float]:
@@ -131,7 +141,10 @@ class ColmapModel:
 
 
 def build_model(stored: list[dict], work_dir: str | Path, max_image_size: int = 1600,
-                max_num_features: int = 8000, num_threads: int = 2) -> ColmapModel:
+                max_num_features: int = 8000, num_threads: int = 2, query_max_image_size: int | None = None,
+                query_max_num_features: int | None = None) -> ColmapModel:
+    """The stored side, SIFT at ``max_image_size`` / ``max_num_features``; the queries later use
+    ``query_max_image_size`` / ``query_max_num_features`` (default: the same as the stored images)."""
     work_dir = Path(work_dir)
     if work_dir.exists():
         shutil.rmtree(work_dir)
@@ -186,7 +199,9 @@ def build_model(stored: list[dict], work_dir: str | Path, max_image_size: int = 
         pts = rec.image(image_id).points2D
         point3D_of_kp[image_id] = np.array(
             [row_of[p.point3D_id] if p.has_point3D() else -1 for p in pts], dtype=np.int64)
-    options = {"max_image_size": max_image_size, "max_num_features": max_num_features, "num_threads": num_threads}
+    options = {"max_image_size": max_image_size, "max_num_features": max_num_features, "num_threads": num_threads,
+               "query_max_image_size": int(query_max_image_size or max_image_size),
+               "query_max_num_features": int(query_max_num_features or max_num_features)}
     setup_s = {"extract": t1 - t0, "match": t2 - t1, "triangulate": t3 - t2}
     return ColmapModel(work_dir, db_path, image_dir, rec, stored_ids, point3D_of_kp, xyz, options, setup_s)
 
@@ -205,7 +220,7 @@ def localize(model: ColmapModel, query: dict) -> dict:
         pycolmap.extract_features(
             model.db_path, model.image_dir, image_names=[name], camera_mode=pycolmap.CameraMode.SINGLE,
             reader_options=_reader_options(query["K"]),
-            extraction_options=_extraction_options(opts["max_image_size"], opts["max_num_features"],
+            extraction_options=_extraction_options(opts["query_max_image_size"], opts["query_max_num_features"],
                                                    opts["num_threads"]),
             device=pycolmap.Device.cpu)
         steps["extract"] = time.perf_counter() - t0
@@ -304,16 +319,22 @@ def pose_errors(T_est, T_gt) -> tuple[float, float]:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--strecha", default="/work/shared/data/strecha_fountain_P11/"
-                        "Benchmarking_Camera_Calibration_2008/fountain-P11")
+    parser.add_argument("--strecha", default=str(STRECHA_DEFAULT))
     parser.add_argument("--queries", default="0,5,10")
-    parser.add_argument("--out", default="/tmp/colmap_peer/strecha.json")
+    parser.add_argument("--out", default=str(ROOT / "bench" / "results" / "colmap_peer.json"))
     parser.add_argument("--work", default="/tmp/colmap_peer/work")
     parser.add_argument("--max-image-size", type=int, default=1600)
     parser.add_argument("--max-num-features", type=int, default=8000)
     parser.add_argument("--no-half-pixel", action="store_true",
                         help="diagnostic: give COLMAP cx, cy WITHOUT the +0.5 shift, to see what the convention costs")
     args = parser.parse_args()
+    if pycolmap is None:
+        print("[bench] SKIP colmap_peer: pycolmap is not installed (pip install -e '.[bench]')", file=sys.stderr)
+        return 0
+    if not (Path(args.strecha) / "images").is_dir():
+        print(f"[bench] SKIP colmap_peer: no Strecha fountain-P11 at {args.strecha} (needs ../shared/data)",
+              file=sys.stderr)
+        return 0
     if args.no_half_pixel:
         global _colmap_params
         _with_shift = _colmap_params
@@ -336,9 +357,11 @@ def main() -> int:
               f"({', '.join(f'{k}={v:.2f}' for k, v in r['seconds_by_step'].items())}) setup={run['setup_s']} "
               f"points3D={run['points3D']} error={r['error']}", file=sys.stderr)
         results.append({"query": images[q].name, "position_error_m": dpos, "rotation_error_deg": drot, **run})
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps({"pycolmap": pycolmap.__version__, "options": vars(args),
-                                          "results": results}, indent=1))
+    sys.path.insert(0, str(ROOT / "bench"))
+    from provenance import provenance, write_result
+
+    write_result(args.out, {"benchmark": "COLMAP peer alone: Strecha fountain-P11 leave-one-out", **provenance(),
+                            "pycolmap": pycolmap.__version__, "options": vars(args), "results": results})
     return 0
 
 

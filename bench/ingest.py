@@ -28,7 +28,6 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
-import os
 import platform
 import shutil
 import sqlite3
@@ -37,11 +36,10 @@ import subprocess
 import sys
 import tempfile
 import time
-from datetime import datetime, timezone
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+sys.path[:0] = [str(ROOT), str(ROOT / "bench")]
 
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
@@ -49,6 +47,7 @@ import numpy as np  # noqa: E402
 from db.store import Store  # noqa: E402
 from mri3d.ingest import ingest  # noqa: E402
 from mri3d.manifest import load_manifest  # noqa: E402
+from provenance import provenance, write_result  # noqa: E402
 
 FIXTURES = ROOT / "fixtures"
 KARLSRUHE_MANIFEST = FIXTURES / "karlsruhe" / "manifest.json"
@@ -137,6 +136,8 @@ def karlsruhe_manifest(folder: Path) -> tuple[Path, str]:
         path = folder / "karlsruhe.json"
         path.write_text(json.dumps(manifest_from_sequence(SHARED_KARLSRUHE, path, geoid_grid=GEOID_GRID)))
         return path, "../shared/data/karlsruhe_2010_03_09_drive_0023"
+    log("../shared/data/karlsruhe_2010_03_09_drive_0023 is not there (a fresh clone): karlsruhe_real uses the "
+        "10 pairs bundled in fixtures/karlsruhe instead of the 40")
     return KARLSRUHE_MANIFEST, "fixtures/karlsruhe"
 
 
@@ -172,6 +173,14 @@ def timed_ingest(manifest: Path, db: Path, n_expected: int, features: bool = Tru
     return elapsed
 
 
+def clocked(fn, *args, **kwargs) -> tuple[float, float]:
+    """(wall seconds, process CPU seconds of all threads) of one call. The CPU time depends much less on
+    what else a shared machine is doing than the wall time."""
+    t0, c0 = time.perf_counter(), time.process_time()
+    fn(*args, **kwargs)
+    return time.perf_counter() - t0, time.process_time() - c0
+
+
 def cli_run(manifest: Path, db: Path) -> float:
     t0 = time.perf_counter()
     subprocess.run([sys.executable, "-c", "from mri3d.cli import main; main()", "ingest", "manifest",
@@ -188,12 +197,20 @@ def bench_dataset(name: str, manifest: Path, work: Path, repeat: int, source: st
         f"{'x' + str(first.shape[2]) if first.ndim == 3 else ' gray'}, {sum(sizes) / 2**20:.1f} MiB of PNG")
     touch_files(files)  # warm the page cache, so every measurement below starts alike
     ingest_s, baseline_s, files_s, plain_s = [], [], [], []
+    cpu = {"ingest": [], "without_features": [], "baseline": [], "files_only": []}
+
+    def measure(key, runs, fn, *args, **kwargs):
+        wall, c = clocked(fn, *args, **kwargs)
+        runs.append(wall)
+        cpu[key].append(c)
+
     for r in range(repeat):
-        baseline_s.append(touch_files(files))
+        measure("baseline", baseline_s, touch_files, files)
         with Store(work / f"{name}-files-{r}.sqlite") as store:
-            files_s.append(touch_files(files, store))
-        plain_s.append(timed_ingest(manifest, work / f"{name}-plain-{r}.sqlite", n_pairs, features=False))
-        ingest_s.append(timed_ingest(manifest, work / f"{name}-{r}.sqlite", n_pairs))
+            measure("files_only", files_s, touch_files, files, store)
+        measure("without_features", plain_s, timed_ingest, manifest, work / f"{name}-plain-{r}.sqlite", n_pairs,
+                features=False)
+        measure("ingest", ingest_s, timed_ingest, manifest, work / f"{name}-{r}.sqlite", n_pairs)
         log(f"  rep {r + 1}/{repeat}: ingest {ingest_s[-1]:.3f} s ({n_pairs / ingest_s[-1]:.1f} pairs/s), "
             f"without features {plain_s[-1]:.3f} s ({n_pairs / plain_s[-1]:.1f} pairs/s), "
             f"files only {files_s[-1]:.3f} s, baseline {baseline_s[-1]:.3f} s")
@@ -202,6 +219,7 @@ def bench_dataset(name: str, manifest: Path, work: Path, repeat: int, source: st
     cli_s = cli_run(manifest, work / f"{name}-cli.sqlite")
     log(f"  CLI end to end: {cli_s:.3f} s")
     med_i, med_b, med_f, med_p = (statistics.median(v) for v in (ingest_s, baseline_s, files_s, plain_s))
+    cpu_med = {k: statistics.median(v) for k, v in cpu.items()}
     return {
         "source": source,
         "pairs": n_pairs,
@@ -220,8 +238,17 @@ def bench_dataset(name: str, manifest: Path, work: Path, repeat: int, source: st
         "feature_cost_ms_per_pair": 1e3 * (med_i - med_p) / n_pairs,
         "baseline_pairs_per_s": n_pairs / med_b,
         "ratio_ingest_to_baseline": med_i / med_b,
-        "db_cost_beyond_baseline_ms_per_pair": 1e3 * (med_i - med_b) / n_pairs,
-        "sql_cost_beyond_file_writes_ms_per_pair": 1e3 * (med_i - med_f) / n_pairs,
+        "ratio_without_features_to_baseline": med_p / med_b,
+        "db_cost_beyond_baseline_ms_per_pair": 1e3 * (med_p - med_b) / n_pairs,
+        "sql_cost_beyond_file_writes_ms_per_pair": 1e3 * (med_p - med_f) / n_pairs,
+        "costs_what": "db_cost_beyond_baseline and sql_cost_beyond_file_writes are of the ingest WITHOUT features "
+                      "(the features are feature_cost_ms_per_pair): storing beyond touching the files, and the "
+                      "rows and transactions beyond writing the files",
+        "cpu_s": {"median": cpu_med, "runs": cpu,
+                  "what": "process CPU time (all threads) of the same calls: less sensitive to the machine's load"},
+        "cpu_ratio_ingest_to_baseline": cpu_med["ingest"] / cpu_med["baseline"],
+        "cpu_ratio_without_features_to_baseline": cpu_med["without_features"] / cpu_med["baseline"],
+        "cpu_feature_cost_ms_per_pair": 1e3 * (cpu_med["ingest"] - cpu_med["without_features"]) / n_pairs,
         "cli_end_to_end_s": cli_s,
         "cli_pairs_per_s": n_pairs / cli_s,
     }
@@ -239,29 +266,11 @@ def filesystem_of(path: Path) -> str | None:
     return best[2] if best else None
 
 
-def machine_info(work: Path) -> dict:
-    cpu_model = None
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu_model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return {
-        "cpu_count": os.cpu_count(),
-        "cpus_usable": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
-        "cpu_model": cpu_model,
-        "python": sys.version.split()[0],
-        "implementation": platform.python_implementation(),
-        "platform": platform.platform(),
-        "machine": platform.machine(),
-        "sqlite": sqlite3.sqlite_version,
-        "opencv": cv2.__version__,
-        "numpy": np.__version__,
-        "workdir": str(work),
-        "workdir_filesystem": filesystem_of(work),
-    }
+def machine_info(work: Path, machine: dict) -> dict:
+    """The common machine record (bench/provenance.py) plus what fsync cost depends on: the work directory's
+    file system."""
+    return {**machine, "machine": platform.machine(), "sqlite": sqlite3.sqlite_version, "opencv": cv2.__version__,
+            "numpy": np.__version__, "workdir": str(work), "workdir_filesystem": filesystem_of(work)}
 
 
 def main(argv=None) -> int:
@@ -274,6 +283,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.pairs < 1 or args.repeat < 1:
         ap.error("--pairs and --repeat must be at least 1")
+    meta = provenance()  # before the run: the load average it started under
     work = Path(tempfile.mkdtemp(prefix="mri3d-bench-", dir=args.workdir))
     log(f"work directory {work}")
     try:
@@ -288,8 +298,9 @@ def main(argv=None) -> int:
         pps = results["kitti_size_synthetic"]["pairs_per_s_without_features"]
         out = {
             "benchmark": "mri3d ingest throughput",
-            "when": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-            "machine": machine_info(work),
+            **meta,
+            "machine": machine_info(work, meta["machine"]),
+            "options": {"pairs": args.pairs, "repeat": args.repeat},
             "method": ("in-process load_manifest + ingest into a fresh SQLite database per repetition; "
                        "median of the repetitions; baseline = read + cv2.imdecode + sha256 of the same files "
                        "in the same run; files_only adds Store.put_file of every file (no SQL)"),
@@ -299,10 +310,8 @@ def main(argv=None) -> int:
                        "measured_pairs_per_s": pps, "met": pps >= TARGET_PAIRS_PER_S},
             "datasets": results,
         }
-        text = json.dumps(out, indent=2)
-        print(text)
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(text + "\n")
+        print(json.dumps(out, indent=2))
+        write_result(args.out, out)  # overwritten whole, never merged with an older run
         log(f"wrote {args.out}; {pps:.1f} pairs/s for 1242x375 colour pairs without features "
             f"(target >= {TARGET_PAIRS_PER_S:g}: {'met' if pps >= TARGET_PAIRS_PER_S else 'NOT met'})")
     finally:

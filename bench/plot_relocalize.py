@@ -1,4 +1,5 @@
-"""Draw bench/results/relocalize.json: query time against the database size, with COLMAP's time per photo.
+"""Draw bench/results/relocalize.json: query time against the database size, with COLMAP's time per photo
+(at mri3d's image size and feature budget, and at its best: full size, 8,000 features).
 
     python bench/plot_relocalize.py [--json bench/results/relocalize.json] [--out docs/relocalize_latency.png]
 """
@@ -28,14 +29,20 @@ def main() -> None:
     ax.semilogx(n, [s["query_s_p50"] for s in r["sizes"]], "o-", label="mri3d p50")
     ax.semilogx(n, [s["query_s_p99"] for s in r["sizes"]], "s--", label="mri3d p99")
     ax.semilogx(n, [s["first_query_s"] for s in r["sizes"]], "x:", label="mri3d first query (builds the index)")
-    colmap = (r.get("colmap") or {}).get("summary") or {}
-    if colmap.get("seconds_median"):
-        ax.axhline(colmap["seconds_median"], color="k", lw=0.8, label="COLMAP per photo (true-place views only)")
+    if all("query_cpu_s_p50" in s for s in r["sizes"]):
+        ax.semilogx(n, [s["query_cpu_s_p50"] for s in r["sizes"]], "d-.", label="mri3d CPU time p50 (all threads)")
+    configs = (r.get("colmap") or {}).get("configs") or {}
+    for (key, run), style in zip(configs.items(), ("-", "--")):
+        s = run.get("summary") or {}
+        if s.get("seconds_median"):
+            ax.axhline(s["seconds_median"], color="k", lw=0.8, ls=style,
+                       label=f"{run['config']['label']} (7 true-place views only)")
     ax.axhline(0.4, color="r", lw=0.6, ls="-.", label="target p50 at 1,000 (0.4 s)")
     ax.set_xlabel("stored images")
     ax.set_ylabel("seconds per 1280x960 photo (2 cores)")
     ax.set_title("Relocalisation latency against the database size")
-    ax.legend(fontsize=8)
+    ax.set_ylim(bottom=0)
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(0.0, 0.93))
     fig.tight_layout()
     fig.savefig(args.out, dpi=110)
 

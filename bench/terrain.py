@@ -1,9 +1,12 @@
 """Terrain map build: pairs per second and accuracy against known surfaces, JSON out.
 
-1. The 10 bundled real Karlsruhe pairs (1344x372): `build_terrain` time per pair (median of 3 runs) against
+1. The 10 bundled real Karlsruhe pairs (1344x372): `build_terrain` time per pair (median of 5 runs) against
    the baseline of the dense disparity alone on the same pairs, measured in the same run.
 2. A synthetic KITTI-layout drive (tests/synthetic, 1242x375, real trajectory and calibration): point-to-surface
    distance of the map against the scene's true planes, median and 90th percentile by range.
+
+Both use only files in the repository (no ../shared). A section that fails is recorded in the JSON with its
+error and the other still runs (exit status 1 then); the JSON is overwritten whole, never merged.
 
     python bench/terrain.py [--out bench/results/terrain.json]
 """
@@ -12,17 +15,17 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
+import shutil
 import sys
 import tempfile
 import time
+import traceback
 from pathlib import Path
 
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
+sys.path[:0] = [str(ROOT), str(ROOT / "tests"), str(ROOT / "bench")]
 
 from db.store import Store  # noqa: E402
 from mri3d.ingest import ingest  # noqa: E402
@@ -31,27 +34,34 @@ from mri3d.kitti_ingest import kitti_source  # noqa: E402
 from mri3d.manifest import load_manifest  # noqa: E402
 from mri3d.terrain import TerrainOptions, ValidityBox, build_terrain, pair_points, select_pairs  # noqa: E402
 from mri3d.terrain_io import read_ply  # noqa: E402
+from provenance import provenance, write_result  # noqa: E402
 
 
 def karlsruhe(work: Path) -> dict:
     store = Store(work / "k.sqlite")
     ingest(store, load_manifest(ROOT / "fixtures" / "karlsruhe" / "manifest.json"))
     options = TerrainOptions(camera_height_m=CAMERA_HEIGHT_ABOVE_ROAD_M, min_spacing_m=0.0)
-    runs, dense_only = [], []
-    for k in range(3):
-        t0 = time.perf_counter()
+    runs, dense_only, runs_cpu, dense_cpu = [], [], [], []
+    for k in range(5):  # alternating, so a change of load on the shared machine touches both alike
+        t0, c0 = time.perf_counter(), time.process_time()
         report = build_terrain(store, "2010_03_09_drive_0023", work / f"k{k}.ply", options)
         runs.append(time.perf_counter() - t0)
+        runs_cpu.append(time.process_time() - c0)
         used, _ = select_pairs(store, 1, 0.0)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         for pair in used:
             pair_points(store, pair, options)
         dense_only.append(time.perf_counter() - t0)
+        dense_cpu.append(time.process_time() - c0)
     n = report["pairs_used"]
     return {"pairs": n, "points": report["points_written"], "dropped_by_box": report["points_dropped_by_box"],
-            "build_s_median": float(np.median(runs)), "pairs_per_s": n / float(np.median(runs)),
+            "repeat": len(runs), "build_s_median": float(np.median(runs)), "pairs_per_s": n / float(np.median(runs)),
             "dense_and_georeference_only_s_median": float(np.median(dense_only)),
-            "ratio_build_to_dense": float(np.median(runs) / np.median(dense_only))}
+            "ratio_build_to_dense": float(np.median(runs) / np.median(dense_only)),
+            "build_cpu_s_median": float(np.median(runs_cpu)), "dense_cpu_s_median": float(np.median(dense_cpu)),
+            "cpu_ratio_build_to_dense": float(np.median(runs_cpu) / np.median(dense_cpu)),
+            "runs": {"build_s": runs, "dense_s": dense_only, "build_cpu_s": runs_cpu, "dense_cpu_s": dense_cpu},
+            "what": "cpu = process CPU time of all threads; it depends much less than wall time on the machine's load"}
 
 
 def synthetic(work: Path) -> dict:
@@ -82,15 +92,26 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default=str(ROOT / "bench" / "results" / "terrain.json"))
     args = parser.parse_args()
+    result = {"benchmark": "mri3d terrain map build", **provenance(),
+              "method": "karlsruhe_real: median of 5 build_terrain runs of the 10 bundled pairs (stride 2, no spacing "
+                        "gate) against the dense disparity + georeferencing of the same pairs in the same run; "
+                        "synthetic_truth: distance of every map point to the nearest true plane of the scene"}
     work = Path(tempfile.mkdtemp(prefix="mri3d-bench-terrain-"))
-    result = {"benchmark": "mri3d terrain map build",
-              "machine": {"cpu_count": os.cpu_count(), "python": platform.python_version(),
-                          "platform": platform.platform()},
-              "karlsruhe_real": karlsruhe(work), "synthetic_truth": synthetic(work)}
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(result, indent=1))
+    failed = []
+    try:
+        for name, fn in (("karlsruhe_real", karlsruhe), ("synthetic_truth", synthetic)):
+            try:
+                result[name] = fn(work)
+            except Exception as exc:  # noqa: BLE001 - one failing section must not lose the other
+                traceback.print_exc()
+                print(f"[bench] section {name} FAILED: {type(exc).__name__}: {exc}", file=sys.stderr)
+                result[name] = {"status": "failed", "error": f"{type(exc).__name__}: {exc}"}
+                failed.append(name)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    write_result(args.out, result)
     print(json.dumps(result, indent=1))
-    return 0
+    return 1 if failed else 0
 
 
 if __name__ == "__main__":

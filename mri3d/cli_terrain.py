@@ -8,7 +8,7 @@ import click
 
 from mri3d.cli import (DEFAULT_DB, _parse_floats, db_option, echo_json, main, open_store,  # noqa: F401
                        reports_errors)
-from mri3d.errors import InputError
+from mri3d.errors import InputError, Mri3dError
 
 @main.group()
 def terrain():
@@ -52,32 +52,38 @@ def _box(text: str | None):
 @reports_errors
 def terrain_build(db_path, out_file, drive, crs, voxel_m, box, camera_height_m, min_spacing_m, stride_px, grid_path,
                   cell_m, picture_path, false_colour, follow, follow_idle_s, as_json):
-    """Dense stereo of every selected pair into one coloured point cloud (and grids)."""
-    import time
+    """Dense stereo of every selected pair into one coloured point cloud (and grids).
 
-    from db import records
+    With ``--follow`` the map is rebuilt whenever the drive's pair count changes (a drive not there yet is
+    waited for), each rebuild replacing the files whole; Ctrl-C (SIGINT) or SIGTERM stops it cleanly: the
+    last complete map stays, its report is printed and the exit status is 0.
+    """
+    import signal
+    import threading
+
     from mri3d.terrain import TerrainOptions, build_terrain, record_map
 
     options = TerrainOptions(camera_height_m=camera_height_m, box=_box(box), min_spacing_m=min_spacing_m,
                              stride_px=stride_px, crs=crs, false_colour=false_colour)
+    report = None
     with open_store(db_path) as store:
         drive = drive or only_drive(store)
-        seen, idle_since = -1, time.monotonic()
-        while True:
-            count = store.db["pair"].count_where("drive_id = ?", [records.find_drive(store.db, drive)["id"]]) \
-                if records.find_drive(store.db, drive) else 0
-            if count != seen:  # off-line: once; follow mode: rebuild whenever pairs were added
-                report = build_terrain(store, drive, out_file, options, voxel_m, cell_m if grid_path else None,
-                                       grid_path, picture_path, progress=not as_json)
-                report["map_id"] = record_map(store, report)
-                seen, idle_since = count, time.monotonic()
-                if not follow:
-                    break
-                click.echo(f"map {report['map_id']}: {report['pairs_used']} pairs, {report['points_written']} points",
-                           err=True)
-            if follow_idle_s is not None and time.monotonic() - idle_since > follow_idle_s:
-                break
-            time.sleep(1.0)
+        if not follow:
+            report = build_terrain(store, drive, out_file, options, voxel_m, cell_m if grid_path else None,
+                                   grid_path, picture_path, progress=not as_json)
+            report["map_id"] = record_map(store, report)
+        else:
+            main_thread = threading.current_thread() is threading.main_thread()  # signals reach only that one
+            previous = {sig: signal.signal(sig, _stop_following) for sig in (signal.SIGINT, signal.SIGTERM)} \
+                if main_thread else {}
+            try:
+                report = _follow(store, drive, out_file, options, voxel_m, cell_m if grid_path else None, grid_path,
+                                 picture_path, follow_idle_s, as_json)
+            finally:
+                for sig, handler in previous.items():
+                    signal.signal(sig, handler)
+    if report is None:
+        raise Mri3dError(f"stopped before drive {drive} had a pair to map")
     if as_json:
         echo_json({k: v for k, v in report.items() if k != "per_pair"})
         return
@@ -88,6 +94,44 @@ def terrain_build(db_path, out_file, drive, crs, voxel_m, box, camera_height_m, 
         click.echo(f"  skipped pair {item['pair_id']}: {item['reason']}")
     for kind, path in report["files"].items():
         click.echo(f"  {kind}: {path}")
+
+
+class _StopFollowing(Exception):
+    """Raised by the SIGINT/SIGTERM handler of ``terrain build --follow``."""
+
+
+def _stop_following(signum, frame):
+    raise _StopFollowing(signum)
+
+
+def _follow(store, drive, out_file, options, voxel_m, cell_m, grid_path, picture_path, follow_idle_s, as_json):
+    """Rebuild the map whenever the drive's pairs change, until stopped or idle; the last complete report."""
+    import time
+
+    from db import records
+    from mri3d.terrain import build_terrain, record_map
+
+    report, seen, idle_since, waiting_said = None, None, time.monotonic(), False
+    try:
+        while True:
+            row = records.find_drive(store.db, drive)
+            count = store.db["pair"].count_where("drive_id = ?", [row["id"]]) if row else 0
+            if count and count != seen:
+                report = build_terrain(store, drive, out_file, options, voxel_m, cell_m, grid_path, picture_path,
+                                       progress=not as_json)
+                report["map_id"] = record_map(store, report)
+                seen, idle_since = count, time.monotonic()
+                click.echo(f"map {report['map_id']}: {report['pairs_used']} pairs, {report['points_written']} "
+                           f"points", err=True)
+            elif not count and not waiting_said:
+                click.echo(f"waiting for pairs of drive {drive}", err=True)
+                waiting_said = True
+            if follow_idle_s is not None and time.monotonic() - idle_since > follow_idle_s:
+                break
+            time.sleep(1.0)
+    except _StopFollowing:
+        click.echo("stopped following" + (f"; the map is map {report['map_id']}" if report else ""), err=True)
+    return report
 
 
 @main.command("rig-design")

@@ -17,6 +17,9 @@ what was skipped and why.
 
 from __future__ import annotations
 
+import contextlib
+import os
+import threading
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -166,7 +169,12 @@ def build_terrain(store: Store, drive: str, out_path: str | Path, options: Terra
     voxels = VoxelGrid(voxel_m) if voxel_m else None
     grid = ElevationGrid(grid_cell_m) if grid_cell_m else None
     preview_p, preview_c, per_pair = [], [], []
-    writer = PointCloudWriter(out_path, frame, options.crs)
+    # the cloud is written beside its final name and renamed over it when whole: a reader (or a map being
+    # rebuilt in follow mode) sees the previous complete map or the new one, never a half-written file
+    out_path = Path(out_path)
+    partial = out_path.with_name(f".{out_path.stem}.partial-{os.getpid()}-{threading.get_ident()}{out_path.suffix}")
+    writer = PointCloudWriter(partial, frame, options.crs)
+    complete = False
     try:
         for pair in tqdm(used, desc=f"terrain {row['name']}", unit="pair", disable=not progress):
             p, c, counts = pair_points(store, pair, options)
@@ -186,8 +194,14 @@ def build_terrain(store: Store, drive: str, out_path: str | Path, options: Terra
         if voxels is not None:
             vp, vc, _ = voxels.points()
             writer.write(vp, vc)
-    finally:
         written = writer.close()
+        os.replace(partial, out_path)
+        complete = True
+    finally:
+        if not complete:  # an error or an interrupt: the previous map (if any) stays as it was
+            with contextlib.suppress(Exception):
+                writer.close()
+            partial.unlink(missing_ok=True)
     files = {"cloud": str(out_path)}
     if grid is not None and grid_path:
         files["grid"] = str(write_geotiff(grid_path, grid, frame, options.crs))

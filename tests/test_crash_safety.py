@@ -9,6 +9,12 @@ moments inside the write phase; after every kill the database must be whole
 missing file). A kill that comes after the run has finished starts a fresh
 database, so the kills keep landing in ingests at every stage, also resumed
 ones. A final uninterrupted run completes the drive with each pair once.
+
+No step waits on a fixed clock: a child process is waited for as long as it shows progress (its output
+grows, the database or its WAL changes, image files appear), and only STALL_S without any sign of life
+fails the test. The random kills are placed by progress too (after a seeded random number of the run's
+image files, plus a seeded fraction of the time one file takes), so under any load they land inside the
+ingest.
 """
 
 from __future__ import annotations
@@ -21,6 +27,7 @@ import sqlite3
 import struct
 import subprocess
 import sys
+import threading
 import time
 import zlib
 from pathlib import Path
@@ -36,6 +43,7 @@ CLI = [sys.executable, "-c", "from mri3d.cli import main; main()"]
 N_PAIRS = 30
 N_KILLS = 16
 SEED = 20240613
+STALL_S = 600.0  # a child showing no progress at all for this long has hung: only then does the test fail
 
 
 def png_with_text(data: bytes, text: str) -> bytes:
@@ -138,20 +146,105 @@ def check_consistent(db: Path, stereo: bool = True) -> dict:
         conn.close()
 
 
+def named_files(db: Path) -> int:
+    """Image files the store has given their final (hash) name so far; temporary files are not counted."""
+    folder = db.with_name(db.name + ".images")
+    try:
+        return sum(1 for p in folder.rglob("*") if p.is_file() and not p.name.startswith(".tmp-"))
+    except FileNotFoundError:
+        return 0
+
+
+def _disk_state(db: Path) -> tuple:
+    """What changes on disk while an ingest makes progress: the database and WAL files, the image folder."""
+    state = []
+    for p in (db, db.with_name(db.name + "-wal"), db.with_name(db.name + "-journal")):
+        try:
+            st = p.stat()
+            state.append((st.st_size, st.st_mtime_ns))
+        except FileNotFoundError:
+            state.append(None)
+    folder = db.with_name(db.name + ".images")
+    try:
+        state.append(sum(1 for _ in folder.rglob("*")))
+    except FileNotFoundError:
+        state.append(None)
+    return tuple(state)
+
+
+class Watched:
+    """A child process whose progress is watched: its output (drained by threads) and the database on disk.
+
+    ``wait_until(condition)`` returns when the condition holds or the child has ended; it fails the test
+    only when nothing at all has changed for ``stall_s``: waiting is on progress, never on a fixed clock.
+    """
+
+    def __init__(self, cmd: list[str], db: Path, stall_s: float = STALL_S):
+        self.db, self.stall_s = db, stall_s
+        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        self.out, self.err = bytearray(), bytearray()
+        self._threads = [threading.Thread(target=self._drain, args=(pipe, buf), daemon=True)
+                         for pipe, buf in ((self.proc.stdout, self.out), (self.proc.stderr, self.err))]
+        for t in self._threads:
+            t.start()
+        self.started = time.perf_counter()
+
+    @staticmethod
+    def _drain(pipe, buf: bytearray) -> None:
+        for chunk in iter(lambda: pipe.read1(65536), b""):
+            buf.extend(chunk)
+        pipe.close()
+
+    def _state(self) -> tuple:
+        return len(self.out), len(self.err), _disk_state(self.db)
+
+    def wait_until(self, condition=lambda: False, poll_s: float = 0.01) -> bool:
+        """True if ``condition()`` came true, False if the child ended first."""
+        last, since = self._state(), time.perf_counter()
+        while True:
+            if condition():
+                return True
+            if self.proc.poll() is not None:
+                return False
+            now = self._state()
+            if now != last:
+                last, since = now, time.perf_counter()
+            elif time.perf_counter() - since > self.stall_s:
+                self.kill()
+                pytest.fail(f"{self.proc.args[3:5]} showed no progress for {self.stall_s:.0f} s; stderr: "
+                            f"{self.err.decode(errors='replace')[-2000:]}")
+            time.sleep(poll_s)
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGKILL)
+        self.finish()
+
+    def finish(self) -> tuple[int, str, str]:
+        """(return code, stdout, stderr) once the child has ended; waits on its progress, not on a clock."""
+        self.wait_until()
+        self.proc.wait()
+        for t in self._threads:
+            t.join()
+        return self.proc.returncode, self.out.decode(errors="replace"), self.err.decode(errors="replace")
+
+
+def run_watched(cmd: list[str], db: Path) -> subprocess.CompletedProcess:
+    """``subprocess.run(cmd, capture_output=True, text=True)``, waiting as long as the child makes progress."""
+    code, out, err = Watched(cmd, db).finish()
+    return subprocess.CompletedProcess(cmd, code, out, err)
+
+
 def timed_run(manifest: Path, db: Path) -> tuple[float, float]:
-    """(seconds until the database file appears, seconds until the run ends) of one uninterrupted ingest."""
-    t0 = time.perf_counter()
-    proc = subprocess.Popen(ingest_cmd(manifest, db), stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    t_open = None
-    while proc.poll() is None:
-        if t_open is None and db.exists():
-            t_open = time.perf_counter() - t0
-        time.sleep(0.002)
-    t_end = time.perf_counter() - t0
-    out, err = proc.communicate()
-    assert proc.returncode == 0, err.decode()
+    """(seconds until the first image file is named, seconds per named file after it) of one uninterrupted ingest."""
+    child = Watched(ingest_cmd(manifest, db), db)
+    child.wait_until(lambda: named_files(db) >= 1)
+    t_first = time.perf_counter()
+    code, out, err = child.finish()
+    t_end = time.perf_counter()
+    assert code == 0, err
     assert json.loads(out)["stored"] == N_PAIRS
-    return (t_open if t_open is not None else 0.0), t_end
+    return t_first - child.started, (t_end - t_first) / (2 * N_PAIRS - 1)
 
 
 # Runs the CLI with one function wrapped so that the process SIGKILLs itself at its n-th call.
@@ -215,14 +308,13 @@ def test_sigkill_at_exact_points(tmp_path, point, nth, pairs_after):
     """Deterministic kills at the points between which a pair could be torn, then a rerun completes it."""
     manifest = karlsruhe_manifest(tmp_path / "input")
     db = tmp_path / "db.sqlite"
-    proc = subprocess.run([sys.executable, "-c", FAULT, point, str(nth), *ingest_cmd(manifest, db)[3:]],
-                          capture_output=True, text=True, timeout=120)
+    proc = run_watched([sys.executable, "-c", FAULT, point, str(nth), *ingest_cmd(manifest, db)[3:]], db)
     assert proc.returncode == -signal.SIGKILL, proc.stderr
     counts = check_consistent(db)
     if pairs_after is not None:
         assert counts["pairs"] == pairs_after
     assert 0 < counts["pairs"] < N_PAIRS
-    result = subprocess.run(ingest_cmd(manifest, db), capture_output=True, text=True, timeout=120)
+    result = run_watched(ingest_cmd(manifest, db), db)
     assert result.returncode == 0, result.stderr
     report = json.loads(result.stdout)
     assert (report["stored"], report["already_stored"]) == (N_PAIRS - counts["pairs"], counts["pairs"])
@@ -231,38 +323,38 @@ def test_sigkill_at_exact_points(tmp_path, point, nth, pairs_after):
 
 def test_sigkill_at_random_moments_never_leaves_half_a_pair(tmp_path):
     manifest = karlsruhe_manifest(tmp_path / "input")
-    # calibrate: how long a run takes here, and when it starts touching the database
-    t_open, t_end = timed_run(manifest, tmp_path / "calibrate" / "db.sqlite")
+    # calibrate: when a run names its first image file here, and how long one more file takes after that
+    t_first, per_file = timed_run(manifest, tmp_path / "calibrate" / "db.sqlite")
     check_consistent(tmp_path / "calibrate" / "db.sqlite")
     rng = random.Random(SEED)
-    # mostly inside the write phase, some during start-up and migration
-    delays = sorted(rng.uniform(0.8 * t_open, 1.05 * t_end) for _ in range(N_KILLS))
-    rng.shuffle(delays)
     generation, db = 0, tmp_path / "g0" / "db.sqlite"
     log = []
-    for delay in delays:
-        proc = subprocess.Popen(ingest_cmd(manifest, db), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-        try:
-            proc.wait(timeout=delay)
-        except subprocess.TimeoutExpired:
-            proc.send_signal(signal.SIGKILL)
-            proc.wait()
-        err = proc.stderr.read().decode()
-        proc.stderr.close()
-        finished = proc.returncode == 0  # it may have ended just before the signal
-        assert proc.returncode in (0, -signal.SIGKILL), err
+    for _ in range(N_KILLS):
+        # a seeded random moment, placed by progress: after the target-th image file of this run is named
+        # (0: during start-up, migration or the first pair's features), a seeded fraction of a file's time later
+        before = named_files(db)
+        target = before + rng.randrange(2 * N_PAIRS - before)
+        extra = rng.random() * (t_first if target == before else per_file)
+        child = Watched(ingest_cmd(manifest, db), db)
+        if child.wait_until(lambda: named_files(db) >= target and (target > before or db.exists())):
+            reached = time.perf_counter()
+            child.wait_until(lambda: time.perf_counter() - reached >= extra)
+        child.kill()  # a no-op when it has already ended
+        finished = child.proc.returncode == 0  # it may have ended just before the signal
+        assert child.proc.returncode in (0, -signal.SIGKILL), child.err.decode()
         counts = check_consistent(db)
-        log.append((round(delay, 3), "finished" if finished else "killed", counts["pairs"]))
+        log.append((target, round(extra, 3), "finished" if finished else "killed", counts["pairs"]))
         if counts["pairs"] == N_PAIRS:  # nothing left to interrupt here: the next kill gets a fresh database
             generation += 1
             db = tmp_path / f"g{generation}" / "db.sqlite"
-    print(f"calibration: db at {t_open:.2f} s, done at {t_end:.2f} s; (delay, outcome, pairs after):", log)
-    killed_mid_ingest = [e for e in log if e[1] == "killed" and 0 < e[2] < N_PAIRS]
-    assert len(killed_mid_ingest) >= N_KILLS // 3, f"too few kills landed inside the ingest: {log}"
+    print(f"calibration: first file at {t_first:.2f} s, then {per_file:.3f} s a file; "
+          "(target file, extra s, outcome, pairs after):", log)
+    killed_mid_ingest = [e for e in log if e[2] == "killed" and 0 < e[3] < N_PAIRS]
+    assert len(killed_mid_ingest) >= N_KILLS // 2, f"too few kills landed inside the ingest: {log}"
     # every database, however it was interrupted, completes on an uninterrupted rerun: each pair exactly once
     for g in range(generation + 1):
         db = tmp_path / f"g{g}" / "db.sqlite"
-        result = subprocess.run(ingest_cmd(manifest, db), capture_output=True, text=True, timeout=120)
+        result = run_watched(ingest_cmd(manifest, db), db)
         assert result.returncode == 0, result.stderr
         report = json.loads(result.stdout)
         assert report["stored"] + report["already_stored"] == N_PAIRS and report["skipped"] == 0, report
