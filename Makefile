@@ -1,13 +1,13 @@
 # Two commands do all the set-up on a fresh machine with Python 3.11:
 #   make demo   venv + install + ingest the bundled real Karlsruhe sample + print poses + serve on 127.0.0.1:8000
-#   make test   venv + install + the whole test suite
+#   make test   venv + install + the test suite (all but the tests marked slow; make test-slow runs those)
 PYTHON ?= $(shell command -v python3.11 || command -v python3)
 VENV   ?= .venv
 BIN    := $(VENV)/bin
 DB     ?= demo/mri3d.sqlite
 PORT   ?= 8000
 
-.PHONY: demo demo-data test bench clean
+.PHONY: demo demo-data test test-slow bench clean
 
 $(BIN)/mri3d: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -26,7 +26,11 @@ demo: demo-data
 	$(BIN)/mri3d serve --db $(DB) --host 127.0.0.1 --port $(PORT)
 
 test: $(BIN)/mri3d
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -m "not slow"
+
+# the long end-to-end checks (SIGKILL crash safety, terrain --follow as a process): CI runs them too
+test-slow: $(BIN)/mri3d
+	$(BIN)/python -m pytest -q -m slow
 
 # make bench: every benchmark, each writing its JSON to bench/results/ (overwritten, never merged). It runs
 # from a fresh clone: a section that needs ../shared/data or pycolmap says so and is skipped; a script that

@@ -39,6 +39,7 @@ from test_manifest import absolute
 
 INSDATA = FIXTURES / "karlsruhe" / "2010_03_09_drive_0023" / "2010_03_09_drive_0023_Images" / "insdata.txt"
 SUFFIXES = {"image/png": ".png", "image/jpeg": ".jpg", "image/tiff": ".tif"}
+pytestmark = pytest.mark.slow  # minutes of real processes: `make test-slow` and CI run it, `make test` does not
 CLI = [sys.executable, "-c", "from mri3d.cli import main; main()"]
 N_PAIRS = 30
 N_KILLS = 16
@@ -293,6 +294,7 @@ elif point == "committed":  # right after a COMMIT
 else:
     raise SystemExit(f"unknown fault point {point}")
 from mri3d.cli import main
+
 main()
 """
 

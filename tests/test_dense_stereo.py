@@ -2,7 +2,7 @@
 
 Oracles: the Middlebury 2014 Motorcycle ground truth (fixtures/middlebury/motorcycle: disp0GT.pfm,
 mask0nocc.png 255 = non-occluded, calib.txt), mri3d.middlebury.true_points_cam, a synthetic plane
-shifted by an exact 20 px, and (when ../shared/data is there) the Middlebury 2006 Aloe pair
+shifted by an exact 20 px, and the Middlebury 2006 Aloe pair (fixtures/opencv_aloe)
 shipped with OpenCV's samples (aloeGT.png: full-size pixel disparity, 0 = unknown).
 
 Measured (opencv-contrib 5.1.0, num_disparities=80, block 5, LR 1 px), printed with ``pytest -s``:
@@ -19,13 +19,13 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
-from conftest import FIXTURES, SHARED
+from conftest import FIXTURES
 
 from mri3d.dense_stereo import DenseResult, dense_disparity, points_from_disparity
 from mri3d.middlebury import read_calib, read_pfm, true_points_cam
 
 MOTORCYCLE = FIXTURES / "middlebury" / "motorcycle"
-ALOE = SHARED / "opencv_samples_stereo" / "samples" / "data"
+ALOE = FIXTURES / "opencv_aloe"  # the same three files as ../shared/data/opencv_samples_stereo/samples/data
 
 
 def _stats(result: DenseResult, gt: np.ndarray, mask: np.ndarray, f=None, B=None, doffs=0.0) -> dict:
@@ -183,9 +183,7 @@ def test_synthetic_plane_shift_20px():
     np.testing.assert_allclose(pts[:, 2], 500 * 0.2 / 20.0)
 
 
-def test_aloe_if_present():
-    if not (ALOE / "aloeGT.png").exists():
-        pytest.skip("Aloe pair not present (../shared/data/opencv_samples_stereo)")
+def test_aloe():
     left = cv2.imread(str(ALOE / "aloeL.jpg"), cv2.IMREAD_COLOR)
     right = cv2.imread(str(ALOE / "aloeR.jpg"), cv2.IMREAD_COLOR)
     gt_raw = cv2.imread(str(ALOE / "aloeGT.png"), cv2.IMREAD_GRAYSCALE).astype(np.float32)

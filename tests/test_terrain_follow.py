@@ -30,6 +30,8 @@ from mri3d.terrain import TerrainOptions, build_terrain, maps_json, pair_points,
 from mri3d.terrain_io import read_ply
 from test_manifest import absolute
 
+pytestmark = pytest.mark.slow  # minutes of real processes: `make test-slow` and CI run it, `make test` does not
+
 CLI = [sys.executable, "-c", "from mri3d.cli import main; main()"]
 DRIVE = "2010_03_09_drive_0023"
 STRIDE = 8
