@@ -26,7 +26,6 @@ import time
 from collections import Counter
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -38,7 +37,7 @@ from mri3d.accuracy import accuracy_table, checkpoints_from  # noqa: E402
 from mri3d.errors import GeometryError  # noqa: E402
 from mri3d.ingest import ingest  # noqa: E402
 from mri3d.manifest import load_manifest  # noqa: E402
-from mri3d.middlebury import R_ENU_FROM_CAM_NORTH, manifest_from_pair, read_pfm, true_points_cam  # noqa: E402
+from mri3d.middlebury import checkpoints_from_ground_truth, manifest_from_pair  # noqa: E402
 
 MOTORCYCLE = ROOT / "fixtures" / "middlebury" / "motorcycle"
 CHI2_3_99 = 11.34
@@ -93,23 +92,6 @@ def karlsruhe(work: Path, points: int) -> dict:
     }
 
 
-def checkpoint_specs(n: int, seed: int) -> dict:
-    """Check points as tests/test_accuracy.py makes them: textured, non-occluded, true xyz from the GT."""
-    rng = np.random.default_rng(seed)
-    mask = cv2.imread(str(MOTORCYCLE / "mask0nocc.png"), cv2.IMREAD_GRAYSCALE)
-    gray = cv2.imread(str(MOTORCYCLE / "im0.png"), cv2.IMREAD_GRAYSCALE).astype(float)
-    texture = cv2.blur(gray ** 2, (15, 15)) - cv2.blur(gray, (15, 15)) ** 2
-    disp = read_pfm(MOTORCYCLE / "disp0GT.pfm")
-    ok = (mask == 255) & np.isfinite(disp) & (texture > 100)
-    ok[:20], ok[-20:], ok[:, :90], ok[:, -20:] = False, False, False, False
-    v, u = np.nonzero(ok)
-    pick = rng.choice(len(u), n, replace=False)
-    uv = np.column_stack([u[pick], v[pick]]).astype(float)
-    X_enu = true_points_cam(MOTORCYCLE, uv) @ np.array(R_ENU_FROM_CAM_NORTH).T
-    return {"crs": "enu", "points": [{"id": f"M{k:03d}", "xyz": X_enu[k].tolist(), "pair_id": 1,
-                                      "left_px": uv[k].tolist()} for k in range(n)]}
-
-
 def middlebury(work: Path, n: int, seeds: list[int]) -> dict:
     manifest = work / "middlebury.json"
     manifest.write_text(json.dumps(manifest_from_pair(MOTORCYCLE, manifest)))
@@ -117,7 +99,7 @@ def middlebury(work: Path, n: int, seeds: list[int]) -> dict:
     ingest(store, load_manifest(manifest))
     runs = []
     for seed in seeds:
-        table = accuracy_table(store, checkpoints_from(checkpoint_specs(n, seed), store))
+        table = accuracy_table(store, checkpoints_from(checkpoints_from_ground_truth(MOTORCYCLE, n, seed), store))
         nees = np.array([p["nees"] for p in table["points"]])
         err = np.array([p["error_3d_m"] for p in table["points"]])
         runs.append({"seed": seed, "tried": n, "answered": len(nees),

@@ -93,3 +93,29 @@ def true_points_cam(folder: str | Path, uv_px: np.ndarray) -> np.ndarray:
     X = (uv[:, 0] - K[0, 2]) * Z / K[0, 0]
     Y = (uv[:, 1] - K[1, 2]) * Z / K[1, 1]
     return np.column_stack([X, Y, Z])
+
+
+def checkpoints_from_ground_truth(folder: str | Path, n: int, seed: int) -> dict:
+    """A check-point specification (``mri3d accuracy`` JSON, ``"crs": "enu"``) of ``n`` seeded random left pixels.
+
+    The pixels are non-occluded (mask0nocc.png 255), have a finite GT disparity, lie 20 px inside the image
+    (90 px from the left edge, where the right image has no conjugate) and are textured (grey-level variance
+    over a 15 x 15 window above 100); their true points come from :func:`true_points_cam`, in the pair's
+    ENU frame of :func:`manifest_from_pair` (left camera at the origin, looking north).
+    """
+    import cv2
+
+    folder = Path(folder)
+    rng = np.random.default_rng(seed)
+    mask = cv2.imread(str(folder / "mask0nocc.png"), cv2.IMREAD_GRAYSCALE)
+    gray = cv2.imread(str(folder / "im0.png"), cv2.IMREAD_GRAYSCALE).astype(float)
+    texture = cv2.blur(gray**2, (15, 15)) - cv2.blur(gray, (15, 15)) ** 2
+    disp = read_pfm(folder / "disp0GT.pfm")
+    ok = (mask == 255) & np.isfinite(disp) & (texture > 100)
+    ok[:20], ok[-20:], ok[:, :90], ok[:, -20:] = False, False, False, False
+    v, u = np.nonzero(ok)
+    pick = rng.choice(len(u), n, replace=False)
+    uv = np.column_stack([u[pick], v[pick]]).astype(float)
+    X_enu = true_points_cam(folder, uv) @ np.array(R_ENU_FROM_CAM_NORTH).T
+    return {"crs": "enu", "points": [{"id": f"M{k:03d}", "xyz": X_enu[k].tolist(), "pair_id": 1,
+                                      "left_px": uv[k].tolist()} for k in range(n)]}

@@ -13,7 +13,7 @@ from mri3d.accuracy import accuracy_table, load_checkpoints, write_outputs
 from mri3d.cli import main
 from mri3d.ingest import ingest
 from mri3d.manifest import load_manifest
-from mri3d.middlebury import R_ENU_FROM_CAM_NORTH, manifest_from_pair, read_pfm, true_points_cam
+from mri3d.middlebury import checkpoints_from_ground_truth, manifest_from_pair
 
 MOTORCYCLE = FIXTURES / "middlebury" / "motorcycle"
 
@@ -31,22 +31,8 @@ def middlebury(tmp_path_factory):
 
 def checkpoint_file(root, n=60, seed=2):
     """Check points from the ground truth: non-occluded, textured left pixels and their true 3D points."""
-    rng = np.random.default_rng(seed)
-    mask = cv2.imread(str(MOTORCYCLE / "mask0nocc.png"), cv2.IMREAD_GRAYSCALE)
-    gray = cv2.imread(str(MOTORCYCLE / "im0.png"), cv2.IMREAD_GRAYSCALE).astype(float)
-    texture = cv2.blur(gray**2, (15, 15)) - cv2.blur(gray, (15, 15)) ** 2
-    disp = read_pfm(MOTORCYCLE / "disp0GT.pfm")
-    ok = (mask == 255) & np.isfinite(disp) & (texture > 100)
-    ok[:20], ok[-20:], ok[:, :90], ok[:, -20:] = False, False, False, False
-    v, u = np.nonzero(ok)
-    pick = rng.choice(len(u), n, replace=False)
-    uv = np.column_stack([u[pick], v[pick]]).astype(float)
-    X_cam = true_points_cam(MOTORCYCLE, uv)
-    X_enu = X_cam @ np.array(R_ENU_FROM_CAM_NORTH).T  # the left camera sits at the ENU origin
-    points = [{"id": f"M{k:02d}", "xyz": X_enu[k].tolist(), "pair_id": 1, "left_px": uv[k].tolist()}
-              for k in range(n)]
     path = root / "checkpoints.json"
-    path.write_text(json.dumps({"crs": "enu", "points": points}))
+    path.write_text(json.dumps(checkpoints_from_ground_truth(MOTORCYCLE, n, seed)))
     return path
 
 

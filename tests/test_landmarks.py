@@ -72,7 +72,7 @@ def test_point_errors_reach_the_resected_pose_as_predicted():
 @pytest.fixture(scope="module")
 def stereo_views():
     scene = build_scene(np.array([[-10.0, 0, 0], [40.0, 0, 0]]), ground_up=-1.6, seed=7)
-    from tests.test_relocalize import look
+    from tests.synthetic.scene import look
     T_left = look([2.0, 0.0, 0.0], 25.0, -10.0)
     T_right = T_left.copy()
     T_right[:3, 3] = T_left[:3, 3] + T_left[:3, 0] * 0.5     # 0.5 m baseline to the right

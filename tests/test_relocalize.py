@@ -18,7 +18,7 @@ from mri3d.indexing import index_images
 from mri3d.ingest import ingest
 from mri3d.manifest import load_manifest
 from mri3d.relocalize import relocalize
-from tests.synthetic.scene import build_scene
+from tests.synthetic.scene import build_scene, look
 
 STRECHA = Path(__file__).resolve().parents[2] / "shared" / "data" / "strecha_fountain_P11"
 ORIGIN = {"lat_deg": 49.0, "lon_deg": 8.4, "h_m": 150.0}
@@ -27,19 +27,6 @@ ORIGIN = {"lat_deg": 49.0, "lon_deg": 8.4, "h_m": 150.0}
 def rotation_error_deg(R_a, R_b) -> float:
     c = (np.trace(np.asarray(R_a).T @ np.asarray(R_b)) - 1.0) / 2.0
     return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
-
-
-def look(position, yaw_deg, pitch_deg) -> np.ndarray:
-    """T_enu_from_cam of an OpenCV camera at ``position`` heading ``yaw_deg`` (from east, counter-clockwise)."""
-    y, p = np.radians(yaw_deg), np.radians(pitch_deg)
-    fwd = np.array([np.cos(y) * np.cos(p), np.sin(y) * np.cos(p), np.sin(p)])
-    right = np.cross(fwd, [0.0, 0.0, 1.0])
-    right /= np.linalg.norm(right)
-    down = np.cross(fwd, right)
-    T = np.eye(4)
-    T[:3, :3] = np.column_stack([right, down, fwd])
-    T[:3, 3] = position
-    return T
 
 
 def photo_set(tmp_path, camera: dict, images: list[tuple[str, np.ndarray]], origin=ORIGIN,

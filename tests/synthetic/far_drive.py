@@ -18,7 +18,7 @@ import dataclasses
 
 import numpy as np
 
-from .scene import Scene, build_scene
+from .scene import Scene, build_scene, look
 
 BASELINE_M = 0.57
 PITCH_DEG = -5.0
@@ -31,20 +31,6 @@ def street(seed: int) -> Scene:
     surfaces = tuple(dataclasses.replace(s, texture_scale=(0.25, 1.0)) if s.name.startswith("facade") else s
                      for s in scene.surfaces)
     return dataclasses.replace(scene, surfaces=surfaces)
-
-
-def look(position, yaw_deg: float, pitch_deg: float) -> np.ndarray:
-    """T_enu_from_cam of an OpenCV camera at ``position`` (ENU m) heading ``yaw_deg`` (from east,
-    counter-clockwise) and pitched ``pitch_deg`` up."""
-    y, p = np.radians(yaw_deg), np.radians(pitch_deg)
-    fwd = np.array([np.cos(y) * np.cos(p), np.sin(y) * np.cos(p), np.sin(p)])
-    right = np.cross(fwd, [0.0, 0.0, 1.0])
-    right /= np.linalg.norm(right)
-    down = np.cross(fwd, right)
-    T = np.eye(4)
-    T[:3, :3] = np.column_stack([right, down, fwd])
-    T[:3, 3] = position
-    return T
 
 
 def camera(width_px: int, height_px: int, focal_px: float) -> np.ndarray:

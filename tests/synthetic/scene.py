@@ -312,3 +312,17 @@ def build_scene(track_enu, ground_up, *, facade_offset_m=7.0, facade_height_m=12
     return Scene(tuple(surfaces), seed=seed,
                  info={"track_dir_enu": u_dir, "left_dir_enu": w_dir, "track_mean_en": mean,
                        "ground_up": float(ground_up)})
+
+
+def look(position, yaw_deg: float, pitch_deg: float) -> np.ndarray:
+    """T_enu_from_cam of an OpenCV camera at ``position`` (ENU m) heading ``yaw_deg`` (from east,
+    counter-clockwise) and pitched ``pitch_deg`` up."""
+    y, p = np.radians(yaw_deg), np.radians(pitch_deg)
+    fwd = np.array([np.cos(y) * np.cos(p), np.sin(y) * np.cos(p), np.sin(p)])
+    right = np.cross(fwd, [0.0, 0.0, 1.0])
+    right /= np.linalg.norm(right)
+    down = np.cross(fwd, right)
+    T = np.eye(4)
+    T[:3, :3] = np.column_stack([right, down, fwd])
+    T[:3, 3] = position
+    return T
