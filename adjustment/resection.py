@@ -12,7 +12,7 @@ Model (collinearity equations, OpenCV pinhole, undistorted pixels)::
 
 The unknowns are the pose perturbation (dc_e, dc_n, dc_u, dtheta_e, dtheta_n,
 dtheta_u): ``c' = c + dc`` and ``R_world_from_cam' = Exp(dtheta) @ R_world_from_cam``,
-both in the world frame (the convention of ``adjustment.intersection``). With
+both in the world frame (the convention of ``mri3d.adjustment.intersection``). With
 ``A_j = d uv_j / d X_j`` (2, 3)::
 
     d uv_j / d c     = -A_j

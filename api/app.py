@@ -3,7 +3,7 @@
 Views parse and validate the request, call one ``mri3d.catalog`` function and
 serialise its dict; there is no math and no SQL here. One ``Store`` is opened
 per request on ``flask.g`` and closed at teardown. Errors are RFC 9457
-problem+json (``api/problems.py``).
+problem+json (``mri3d.api.problems``).
 
 Config: ``DB_PATH`` (default ``$MRI3D_DB``, else ``./mri3d.sqlite``),
 ``MAX_CONTENT_LENGTH`` (bytes, default 32 MiB).
@@ -15,16 +15,15 @@ import os
 from importlib.metadata import version
 
 from apiflask import APIBlueprint, APIFlask
-from flask import current_app, g, request, send_file, url_for
+from flask import current_app, request, send_file, url_for
 from marshmallow import RAISE
+from mri3d.api import audit_views, measure_views, problems, relocalize_views, terrain_views
+from mri3d.api.context import close_store, get_store, stored_id
+from mri3d.api.schemas import CrsQuery, Health, Image, ImagePage, Pair, PairPage, PairsQuery, Problem
 
-from api import audit_views, measure_views, problems, relocalize_views, terrain_views
-from api.schemas import CrsQuery, Health, Image, ImagePage, Pair, PairPage, PairsQuery, Problem
-from db.store import DatabaseError, Store
 from mri3d import catalog
-from mri3d.errors import NotFoundError, StorageError
+from mri3d.errors import StorageError
 
-MAX_ID = 2**63 - 1  # SQLite's INTEGER
 IMMUTABLE_MAX_AGE_S = 365 * 24 * 3600
 
 CONVENTIONS = """\
@@ -58,29 +57,6 @@ geometric answer mri3d refuses; 503: storage unavailable; 500: unexpected
 """
 
 bp = APIBlueprint("api", __name__, url_prefix="/api/v1", tag="mri3d")
-
-
-def get_store() -> Store:
-    """This request's store, opened on first use."""
-    if "store" not in g:
-        try:
-            g.store = Store(current_app.config["DB_PATH"])
-        except DatabaseError as exc:
-            raise StorageError(str(exc)) from exc
-    return g.store
-
-
-def close_store(exc: BaseException | None = None) -> None:
-    store = g.pop("store", None)
-    if store is not None:
-        store.close()
-
-
-def stored_id(value: int, field: str) -> int:
-    """``value``, or NotFoundError if it exceeds SQLite's INTEGER (it names nothing; sqlite3 would overflow)."""
-    if value > MAX_ID:
-        raise NotFoundError(f"no {field.removesuffix('_id')} with id {value}", field)
-    return value
 
 
 def listing(list_fn, query: dict) -> dict:

@@ -10,8 +10,9 @@ from apiflask import APIBlueprint, Schema
 from apiflask.fields import Float, Integer
 from apiflask.validators import Range
 from marshmallow import RAISE
+from mri3d.api.context import get_store
 
-from mri3d import audit
+from mri3d.quality import audit
 
 bp = APIBlueprint("audit", __name__, url_prefix="/api/v1/audit", tag="audit")
 
@@ -26,11 +27,6 @@ class DriveAuditQuery(PairAuditQuery):
     min_tie_points = Integer(load_default=audit.Thresholds.min_tie_points, validate=Range(min=0))
     max_sigma_h_m = Float(load_default=audit.Thresholds.max_sigma_h_m, validate=Range(min=0, min_inclusive=False))
 
-
-def get_store():
-    from api.app import get_store as store
-
-    return store()
 
 
 @bp.get("/pairs/<int:pair_id>")
@@ -56,7 +52,7 @@ tie-point y-parallax (pixels) in the rectified frame of the stored calibration
 and of the estimated one. A rig whose calibration has drifted shows a stored
 y-parallax well above the estimated one (`calibration_ok` false).""")
 def relative_orientation(pair_id: int):
-    from mri3d.relative_orientation import pair_relative_orientation
+    from mri3d.quality.relative_orientation import pair_relative_orientation
 
     return pair_relative_orientation(get_store(), pair_id)
 

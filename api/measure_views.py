@@ -4,19 +4,27 @@ from __future__ import annotations
 
 from apiflask import APIBlueprint
 from marshmallow import RAISE
+from mri3d.api.context import get_store
+from mri3d.api.measure_schemas import (
+    AccuracyRequest,
+    AccuracyResult,
+    DistanceRequest,
+    DistanceResult,
+    PointRequest,
+    PointResult,
+    PointsRequest,
+    PolygonRequest,
+    PolygonResult,
+    ResectionRequest,
+    ResectionResult,
+)
 
-from api.measure_schemas import (AccuracyRequest, AccuracyResult, DistanceRequest, DistanceResult, PointRequest,
-                                 PointResult, PointsRequest, PolygonRequest, PolygonResult, ResectionRequest,
-                                 ResectionResult)
-from mri3d import accuracy, measure, resection
+from mri3d.measure import accuracy
+from mri3d.measure import rays as measure
+from mri3d.quality import resection
 
 bp = APIBlueprint("measure", __name__, url_prefix="/api/v1/measure", tag="measure")
 
-
-def get_store():
-    from api.app import get_store as store
-
-    return store()
 
 
 def point_from(spec: dict) -> measure.PointMeasurement:

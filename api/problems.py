@@ -15,7 +15,7 @@ exceptions are logged and answered with a bare 500.
     DatumError                                    422     urn:mri3d:problem:datum-refused
     GeometryError (PoseRejected adds ``code``)    422     urn:mri3d:problem:geometry-refused
     any other Mri3dError                          422     urn:mri3d:problem:refused
-    StorageError, db.store.DatabaseError          503     urn:mri3d:problem:storage-unavailable
+    StorageError, DatabaseError (mri3d.storage)   503     urn:mri3d:problem:storage-unavailable
     unknown route, wrong method, body too large   404, 405, 413   about:blank
     anything else                                 500     about:blank
 
@@ -33,9 +33,17 @@ from http import HTTPStatus
 from flask import current_app, request
 from werkzeug.exceptions import default_exceptions
 
-from db.store import DatabaseError
-from mri3d.errors import (DatumError, GeometryError, InputError, Mri3dError, NotFoundError, UnsupportedMediaError,
-                          PayloadTooLargeError, StorageError)
+from mri3d.errors import (
+    DatumError,
+    GeometryError,
+    InputError,
+    Mri3dError,
+    NotFoundError,
+    PayloadTooLargeError,
+    StorageError,
+    UnsupportedMediaError,
+)
+from mri3d.storage import DatabaseError
 
 MEDIA_TYPE = "application/problem+json"
 TYPE_PREFIX = "urn:mri3d:problem:"

@@ -6,16 +6,12 @@ import json
 
 from apiflask import APIBlueprint
 from flask import request
+from mri3d.api.context import get_store
 
 from mri3d.errors import InputError
 
 bp = APIBlueprint("relocalize", __name__, url_prefix="/api/v1", tag="relocalize")
 
-
-def get_store():
-    from api.app import get_store as store
-
-    return store()
 
 
 @bp.post("/relocalize")
@@ -34,7 +30,7 @@ the stored poses' error. The answer has `position`, `R_enu_from_cam`,
 `matched_images`; too little evidence is refused (422) with the figures. Not
 an image: 415.""", responses={413: "Upload too large", 415: "Not an image", 422: "Refused: too little evidence"})
 def relocalize_photo():
-    from mri3d.relocalize import relocalize
+    from mri3d.relocalize.query import relocalize
 
     upload = request.files.get("photo")
     if upload is None:

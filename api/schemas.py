@@ -11,6 +11,7 @@ from __future__ import annotations
 from apiflask import Schema, fields
 from marshmallow import ValidationError
 
+
 def _matrix(description: str, example=None) -> fields.List:
     meta = {"description": description}
     if example is not None:

@@ -6,19 +6,15 @@ from pathlib import Path
 
 from apiflask import APIBlueprint
 from flask import send_file
+from mri3d.api.context import get_store
 
-from mri3d import terrain
 from mri3d.errors import NotFoundError, StorageError
+from mri3d.terrain import maps as terrain
 
 bp = APIBlueprint("terrain", __name__, url_prefix="/api/v1/terrain", tag="terrain")
 MEDIA = {"ply": "application/octet-stream", "las": "application/vnd.las", "laz": "application/vnd.laszip",
          "tif": "image/tiff", "png": "image/png"}
 
-
-def get_store():
-    from api.app import get_store as store
-
-    return store()
 
 
 @bp.get("/maps")

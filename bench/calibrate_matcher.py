@@ -1,6 +1,6 @@
 """Out-of-sample calibration of the matcher's sigma_px against ground truth, with before/after figures.
 
-``mri3d.stereo_match`` reports ``sigma_px = hypot(SIGMA_SCALE sigma_noise_px, SIGMA_FLOOR_PX)``. This
+``mri3d.vision.stereo_match`` reports ``sigma_px = hypot(SIGMA_SCALE sigma_noise_px, SIGMA_FLOOR_PX)``. This
 script measures matcher errors against independent ground truth at seeded random pixels and fits the two
 constants on one set, reporting on the others:
 
@@ -20,7 +20,7 @@ constants on one set, reporting on the others:
   ``sigma_px`` as its sigma: the match is two-dimensional, and the reported sigma is the along-line one).
 
 Pixels (u, v) = (column, row), centre of the top-left pixel (0, 0); disparity ``u_left - u_right``.
-The disparity search range is the measurement service's (a point 1 m away, ``mri3d.measure.MIN_RANGE_M``)
+The disparity search range is the measurement service's (a point 1 m away, ``mri3d.measure.rays.MIN_RANGE_M``)
 where the calibration is known (Motorcycle, Karlsruhe) and 255 px (the 8-bit GT's range) on Aloe.
 
 Fit: the two constants by maximum likelihood on all answers of the fit set, a Gaussian of the model's
@@ -54,10 +54,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from mri3d import stereo_match  # noqa: E402
 from mri3d.errors import GeometryError  # noqa: E402
-from mri3d.measure import MIN_RANGE_M  # noqa: E402
-from mri3d.middlebury import read_calib, read_pfm  # noqa: E402
+from mri3d.measure.rays import MIN_RANGE_M  # noqa: E402
+from mri3d.sources.middlebury import read_calib, read_pfm  # noqa: E402
+from mri3d.vision import stereo_match  # noqa: E402
 
 MOTORCYCLE = ROOT / "fixtures" / "middlebury" / "motorcycle"
 ALOE = ROOT / "fixtures" / "opencv_aloe"

@@ -43,11 +43,11 @@ sys.path[:0] = [str(ROOT), str(ROOT / "bench")]
 
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
-
-from db.store import Store  # noqa: E402
-from mri3d.ingest import ingest  # noqa: E402
-from mri3d.manifest import load_manifest  # noqa: E402
+from mri3d.db.store import Store  # noqa: E402
 from provenance import provenance, write_result  # noqa: E402
+
+from mri3d.ingest.drive import ingest  # noqa: E402
+from mri3d.ingest.manifest import load_manifest  # noqa: E402
 
 FIXTURES = ROOT / "fixtures"
 KARLSRUHE_MANIFEST = FIXTURES / "karlsruhe" / "manifest.json"
@@ -131,7 +131,7 @@ def karlsruhe_manifest(folder: Path) -> tuple[Path, str]:
     """The real Karlsruhe drive: the 40 pairs of ../shared when present, else the 10 bundled ones."""
     folder.mkdir(parents=True, exist_ok=True)
     if (SHARED_KARLSRUHE / "2010_03_09_drive_0023_Images").is_dir():
-        from mri3d.karlsruhe import manifest_from_sequence
+        from mri3d.sources.karlsruhe import manifest_from_sequence
 
         path = folder / "karlsruhe.json"
         path.write_text(json.dumps(manifest_from_sequence(SHARED_KARLSRUHE, path, geoid_grid=GEOID_GRID)))

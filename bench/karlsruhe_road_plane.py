@@ -18,7 +18,7 @@ SEQ = ROOT.parent / "shared/data/karlsruhe_2010_03_09_drive_0023/2010_03_09_driv
 
 def main() -> int:
     sys.path.insert(0, str(ROOT))
-    from mri3d.karlsruhe import read_calib
+    from mri3d.sources.karlsruhe import read_calib
 
     if not SEQ.exists():
         print(json.dumps({"error": f"{SEQ} not found"}))

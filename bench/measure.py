@@ -5,7 +5,7 @@ decoding, rectification, NCC matching along the epipolar line, intersection with
 the baseline measured in the same run, the same points with the right pixel given (no matching, no
 image decoding). Reports the answered fraction, the refusal reasons, medians, p90 and their ratio.
 
-Middlebury Motorcycle check points (the `mri3d accuracy` path, as tests/test_accuracy.py builds them):
+Middlebury Motorcycle check points (the `mri3d accuracy` path, as tests/measure/test_accuracy.py builds them):
 ``--checkpoints`` random textured non-occluded left pixels per seed, their true 3D points from the
 GT disparity; per seed the answered count, mean/median NEES, the fraction under the 99 % chi-square(3)
 bound (11.34) and the blunders (3D error > 0.1 m). Run from the repository root:
@@ -31,13 +31,14 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from db.store import Store  # noqa: E402
-from mri3d import measure  # noqa: E402
-from mri3d.accuracy import accuracy_table, checkpoints_from  # noqa: E402
+from mri3d.db.store import Store  # noqa: E402
+
 from mri3d.errors import GeometryError  # noqa: E402
-from mri3d.ingest import ingest  # noqa: E402
-from mri3d.manifest import load_manifest  # noqa: E402
-from mri3d.middlebury import checkpoints_from_ground_truth, manifest_from_pair  # noqa: E402
+from mri3d.ingest.drive import ingest  # noqa: E402
+from mri3d.ingest.manifest import load_manifest  # noqa: E402
+from mri3d.measure import rays as measure  # noqa: E402
+from mri3d.measure.accuracy import accuracy_table, checkpoints_from  # noqa: E402
+from mri3d.sources.middlebury import checkpoints_from_ground_truth, manifest_from_pair  # noqa: E402
 
 MOTORCYCLE = ROOT / "fixtures" / "middlebury" / "motorcycle"
 CHI2_3_99 = 11.34
@@ -111,7 +112,7 @@ def middlebury(work: Path, n: int, seeds: list[int]) -> dict:
         print(f"[bench] Middlebury seed {seed}: {runs[-1]}", file=sys.stderr)
     store.close()
     return {"benchmark": f"Middlebury Motorcycle check points ({n} random textured non-occluded pixels per seed, "
-                         "mri3d.accuracy.accuracy_table; NEES of the 3D error, 99 % chi-square(3) bound 11.34)",
+                         "mri3d.measure.accuracy.accuracy_table; NEES of the 3D error, 99 % chi-square(3) bound 11.34)",
             "runs": runs}
 
 

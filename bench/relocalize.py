@@ -13,7 +13,7 @@ The COLMAP peer (bench/colmap_peer.py) localises the same queries against the 7 
 distractors), in two configurations, each labelled in the JSON and the printed table:
 
 - ``colmap_same_budget``: COLMAP at mri3d's image size and feature budget (stored images SIFT at most
-  mri3d.features.MAX_SIDE_PX px with MAX_FEATURES, the query at most mri3d.relocalize.QUERY_MAX_SIDE_PX px
+  mri3d.vision.features.MAX_SIDE_PX px with MAX_FEATURES, the query at most mri3d.relocalize.query.QUERY_MAX_SIDE_PX px
   with QUERY_MAX_FEATURES: 1600 / 4000 and 1024 / 4000 when this was written);
 - ``colmap_best``: COLMAP at its best, as its users run it for accuracy: full-size images, 8,000 features.
 
@@ -54,18 +54,19 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(ROOT), str(ROOT / "tests"), str(ROOT / "bench")]
 os.environ.setdefault("GLOG_minloglevel", "2")  # COLMAP's progress log
 
-from db.store import Store  # noqa: E402
-from mri3d import retrieval  # noqa: E402
-from mri3d.catalog import project_frame  # noqa: E402
-from mri3d.errors import GeometryError  # noqa: E402
-from mri3d.features import MAX_FEATURES as STORED_MAX_FEATURES  # noqa: E402
-from mri3d.features import MAX_SIDE_PX as STORED_MAX_SIDE_PX  # noqa: E402
-from mri3d.ingest import ingest  # noqa: E402
-from mri3d.manifest import load_manifest  # noqa: E402
-from mri3d.relocalize import QUERY_MAX_FEATURES, QUERY_MAX_SIDE_PX, relocalize  # noqa: E402
+from mri3d.db.store import Store  # noqa: E402
 from provenance import provenance, shared_data, write_result  # noqa: E402
 from synthetic.scene import build_scene  # noqa: E402
 from test_relocalize import look, photo_set, read_strecha_camera, rotation_error_deg  # noqa: E402
+
+from mri3d.catalog import project_frame  # noqa: E402
+from mri3d.errors import GeometryError  # noqa: E402
+from mri3d.ingest.drive import ingest  # noqa: E402
+from mri3d.ingest.manifest import load_manifest  # noqa: E402
+from mri3d.relocalize import retrieval  # noqa: E402
+from mri3d.relocalize.query import QUERY_MAX_FEATURES, QUERY_MAX_SIDE_PX, relocalize  # noqa: E402
+from mri3d.vision.features import MAX_FEATURES as STORED_MAX_FEATURES  # noqa: E402
+from mri3d.vision.features import MAX_SIDE_PX as STORED_MAX_SIDE_PX  # noqa: E402
 
 SIZE = (1280, 960)
 K = np.array([[960.0, 0, 639.5], [0, 960.0, 479.5], [0, 0, 1]])
@@ -504,8 +505,8 @@ def main() -> int:
              "pycolmap's cam_from_world covariance by 2000 samples. The synthetic stored poses are exact while "
              "mri3d is told they have 1 cm / 0.01 deg sigma, so its full NEES is expected below 3.",
              "mri3d runs once, at its default (which is also its best); COLMAP twice: 'same_budget' = mri3d's image "
-             "size and feature budget (stored images at most mri3d.features.MAX_SIDE_PX px with MAX_FEATURES, the "
-             "query at most mri3d.relocalize.QUERY_MAX_SIDE_PX with QUERY_MAX_FEATURES), 'best' = full-size images "
+             "size and feature budget (stored images at most mri3d.vision.features.MAX_SIDE_PX px with MAX_FEATURES, the "
+             "query at most mri3d.relocalize.query.QUERY_MAX_SIDE_PX with QUERY_MAX_FEATURES), 'best' = full-size images "
              "with 8,000 features. Both COLMAP configurations use COLMAP's own exhaustive verified matching among "
              "the stored images and match the query against every stored image; mri3d matches at most 6 retrieved "
              "candidates. A px figure larger than the image means the full image."]

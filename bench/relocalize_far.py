@@ -43,12 +43,13 @@ sys.path[:0] = [str(ROOT)]
 SHARED = ROOT.parent / "shared" / "data"
 SHARED_KARLSRUHE = SHARED / "karlsruhe_2010_03_09_drive_0023" / "2010_03_09_drive_0023"
 
-from db.store import Store  # noqa: E402
+from mri3d.db.store import Store  # noqa: E402
+
 from mri3d.errors import GeometryError  # noqa: E402
-from mri3d.ingest import ingest  # noqa: E402
-from mri3d.manifest import load_manifest  # noqa: E402
-from mri3d.measure import load_camera  # noqa: E402
-from mri3d.relocalize import relocalize  # noqa: E402
+from mri3d.ingest.drive import ingest  # noqa: E402
+from mri3d.ingest.manifest import load_manifest  # noqa: E402
+from mri3d.measure.rays import load_camera  # noqa: E402
+from mri3d.relocalize.query import relocalize  # noqa: E402
 from tests.synthetic import far_drive  # noqa: E402
 
 CHI2_3_95 = 7.815
@@ -142,7 +143,7 @@ def synthetic(work: Path, seed: int, pairs: int, step_m: float, inside: int, bey
 # ---- Karlsruhe -----------------------------------------------------------------------------------------------
 
 def _karlsruhe_manifest(work: Path) -> dict:
-    from mri3d.karlsruhe import manifest_from_sequence
+    from mri3d.sources.karlsruhe import manifest_from_sequence
     path = work / "karlsruhe.json"
     grid = ROOT / "fixtures" / "geoid" / "egm96_15_central_europe.gtx"
     return manifest_from_sequence(SHARED_KARLSRUHE, path, geoid_grid=grid)

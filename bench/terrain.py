@@ -27,14 +27,15 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(ROOT), str(ROOT / "tests"), str(ROOT / "bench")]
 
-from db.store import Store  # noqa: E402
-from mri3d.ingest import ingest  # noqa: E402
-from mri3d.karlsruhe import CAMERA_HEIGHT_ABOVE_ROAD_M  # noqa: E402
-from mri3d.kitti_ingest import kitti_source  # noqa: E402
-from mri3d.manifest import load_manifest  # noqa: E402
-from mri3d.terrain import TerrainOptions, ValidityBox, build_terrain, pair_points, select_pairs  # noqa: E402
-from mri3d.terrain_io import read_ply  # noqa: E402
+from mri3d.db.store import Store  # noqa: E402
 from provenance import provenance, write_result  # noqa: E402
+
+from mri3d.ingest.drive import ingest  # noqa: E402
+from mri3d.ingest.kitti import kitti_source  # noqa: E402
+from mri3d.ingest.manifest import load_manifest  # noqa: E402
+from mri3d.sources.karlsruhe import CAMERA_HEIGHT_ABOVE_ROAD_M  # noqa: E402
+from mri3d.terrain.maps import TerrainOptions, ValidityBox, build_terrain, pair_points, select_pairs  # noqa: E402
+from mri3d.terrain.writers import read_ply  # noqa: E402
 
 
 def karlsruhe(work: Path) -> dict:

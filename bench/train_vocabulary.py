@@ -1,4 +1,4 @@
-"""Train the VLAD vocabulary that ships in mri3d/data/vlad_k64.npy (see mri3d.retrieval).
+"""Train the VLAD vocabulary that ships in mri3d/data/vlad_k64.npy (see mri3d.relocalize.retrieval).
 
 k-means (faiss, seed 1) of RootSIFT descriptors of the images bundled in fixtures/ (the 20
 Karlsruhe street images, the Middlebury Motorcycle pair and the KITTI frames): a generic
@@ -20,8 +20,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from mri3d.features import extract  # noqa: E402
-from mri3d.retrieval import train_vocabulary  # noqa: E402
+from mri3d.relocalize.retrieval import train_vocabulary  # noqa: E402
+from mri3d.vision.features import extract  # noqa: E402
 
 
 def main() -> None:

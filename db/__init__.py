@@ -1,0 +1,4 @@
+"""Storage, installed as ``mri3d.db``: the schema and its migrations, the SQLite store (sqlite-utils) and
+every SQL statement of mri3d. It stores and returns plain records and numpy arrays, and imports
+nothing of the rest of mri3d.
+"""

@@ -4,10 +4,9 @@ and SIFT descriptors (uint8, N x 128) as BLOBs; call writes inside ``Store.write
 from __future__ import annotations
 
 import numpy as np
+from mri3d.db.landmarks import images_missing
+from mri3d.db.store import DatabaseError
 from sqlite_utils import Database
-
-from db.landmarks import images_missing
-from db.store import DatabaseError
 
 _KP = np.dtype("<f4")
 

@@ -4,9 +4,8 @@ from __future__ import annotations
 
 import json
 
+from mri3d.db.store import DatabaseError, dumps, now_iso
 from sqlite_utils import Database
-
-from db.store import DatabaseError, dumps, now_iso
 
 SQLITE_MAX_INTEGER = 2**63 - 1  # a larger id cannot be bound as an SQLite INTEGER (OverflowError)
 

@@ -23,9 +23,10 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Iterator
 
+from mri3d.db.schema import migrations
 from sqlite_utils import Database
 
-from db.schema import migrations
+SUFFIXES = {"image/png": ".png", "image/jpeg": ".jpg", "image/tiff": ".tif"}  # stored file suffix by media type
 
 
 class DatabaseError(Exception):

@@ -13,12 +13,11 @@ from pathlib import Path
 import numpy as np
 from pyproj import Geod
 
-from db import records
-from db.store import Store
+from mri3d.db import records
+from mri3d.db.store import SUFFIXES, Store
 from mri3d.errors import InputError, NotFoundError, StorageError
-from mri3d.geodesy import LocalFrame, check_geodetic, crs_from_geodetic, near_box, transformation_description
-from mri3d.ingest import SUFFIXES
-from mri3d.rotations import opk_from_R_enu_from_cam, rpy_from_R_nav_from_imu
+from mri3d.frames.geodesy import LocalFrame, check_geodetic, crs_from_geodetic, near_box, transformation_description
+from mri3d.frames.rotations import opk_from_R_enu_from_cam, rpy_from_R_nav_from_imu
 
 # Camera axes (x right, y down, z forward) to a body-like frame (x forward, y left, z up).
 R_cam_from_fwd = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])

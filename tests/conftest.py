@@ -14,9 +14,10 @@ KARLSRUHE_MANIFEST = FIXTURES / "karlsruhe" / "manifest.json"
 @pytest.fixture(scope="session")
 def karlsruhe_db(tmp_path_factory):
     """A database holding the 10 bundled Karlsruhe pairs (path)."""
-    from db.store import Store
-    from mri3d.ingest import ingest
-    from mri3d.manifest import load_manifest
+    from mri3d.db.store import Store
+
+    from mri3d.ingest.drive import ingest
+    from mri3d.ingest.manifest import load_manifest
 
     path = tmp_path_factory.mktemp("karlsruhe") / "k.sqlite"
     with Store(path) as store:

@@ -3,9 +3,9 @@
     python -m tests.synthetic.make_reloc_fixture [--out fixtures/reloc_synthetic]
 
 Five stereo pairs 1.5 m apart (tests/synthetic/far_drive.py, seed ``SEED``: not the seed on which
-mri3d.relocalize's observation factor was calibrated, bench/relocalize_far.py's 2031), 576 x 216 px with
+mri3d.relocalize.query's observation factor was calibrated, bench/relocalize_far.py's 2031), 576 x 216 px with
 2 grey levels of sensor noise, and photos from other places inside the drive and 5-25 m beyond its last pair. ``truth.json`` holds K, the
-poses (T_enu_from_cam, ENU metres) and what each photo is; tests/test_relocalize.py ingests the pairs with
+poses (T_enu_from_cam, ENU metres) and what each photo is; tests/relocalize/test_relocalize.py ingests the pairs with
 exact stored poses and checks the relocalised photos' covariance against this truth.
 """
 

@@ -1,0 +1,728 @@
+"""Area-based matching of one point along the epipolar line of a rectified pair.
+
+A surveyor's measurement tool, not dense stereo: given a pixel of the left
+rectified image, :func:`match_point` finds its conjugate in the right
+rectified image with a match score, an ambiguity figure and a predicted
+1-sigma of the position along the epipolar line, or refuses the match
+(:class:`~mri3d.errors.GeometryError`, ``field="uv_left_rect"``) with the
+reason and the numbers. Unusable arguments raise
+:class:`~mri3d.errors.InputError`.
+
+Pixels are (u, v) = (column, row) of the *rectified* images (see
+:mod:`mri3d.vision.rectification`), the centre of the top-left pixel at (0, 0).
+Disparity is ``u_left - u_right`` and the vertical (y-) parallax
+``v_left - v_right``, both in rectified pixels.
+
+Method
+------
+1. Template: the ``window_px`` x ``window_px`` window of the left image centred
+   on the pixel nearest to ``uv_left_rect``, in grey (colour images are
+   taken in OpenCV's BGR/BGRA order). A fractional part of ``uv_left_rect``
+   is carried over to the right point unchanged (locally constant
+   disparity), so the template is never resampled.
+2. Similarity: Gaussian-weighted normalised cross-correlation,
+   ``cv2.matchTemplate(..., TM_CCOEFF_NORMED, mask=m)`` with
+   ``m = exp(-r^2 / (4 s^2))``. OpenCV weights the products by ``m^2`` (a
+   Gaussian of sigma ``s = weight_sigma_px``, default ``window_px / 4``) and
+   the means by ``m``; the score stays in [-1, 1] and invariant to gain and
+   offset. Against a flat (e.g. saturated) right window OpenCV returns NaN,
+   inf or huge finite values; such samples count as -1 (no match), in every
+   search below. The weights tie the match to the window centre: at 711 random
+   non-occluded pixels of the Middlebury Motorcycle pair they cut the median
+   disparity error of the accepted matches from 0.20 to 0.14 px and the share
+   more than 1 px off from 11 % to 7 % (``weight_sigma_px=0`` gives the
+   plain, unweighted ``TM_CCOEFF_NORMED``).
+3. Search strip: right-image rows ``v +- band_px`` and the columns of the
+   integer disparities in ``[min_disparity_px, max_disparity_px]`` (default:
+   up to the left border), clipped to where the window fits.
+4. Subpixel: the 2D quadratic through the 3 x 3 NCC samples around the best
+   one (central differences: gradient g, Hessian H), vertex at
+   ``-H^-1 g``; unlike two separate parabolas it is right for obliquely
+   oriented texture, where u and v of the peak are coupled. Then up to
+   ``REFINE_ITERATIONS`` Newton steps on NCC samples 0.5 px apart around the
+   current estimate, the right window resampled by cubic B-spline at exact
+   coordinates. This removes the parabola's "pixel locking" (errors up to
+   0.08-0.14 px on noise-free shifted textures without it, about 0.03 px at
+   most with it). ``cv2.remap`` is not used there because it quantises positions to
+   1/32 px. With a single search row (``band_px=0``) everything is 1D along
+   u and the y-parallax is 0 by construction.
+
+Refusals (``GeometryError``)
+----------------------------
+The window is not inside the left image, or the search strip has no room in
+the right image; too little texture (weighted grey-level std of the template
+below ``min_texture``); the peak lies on the edge of the search range
+(disparity limit or image border: the match may lie outside it). Candidates
+are the rows strictly inside the ``+-band_px`` band; a peak whose neighbour
+on the band's edge row is higher is refused (linear texture or a pair not
+rectified that well). Then, in this order:
+
+- weak match: peak score below ``min_score``;
+- window sizes disagree: the centre ``check_window_px`` x ``check_window_px``
+  part of the template (same relative Gaussian weight), searched over the same
+  strip, has its best match more than 1 px (u or v) from the main window's. A
+  window straddling a depth edge is pulled to the stronger texture's
+  disparity; a smaller window sees less of the other surface;
+- ambiguous match: ``second_score / score`` above ``max_ambiguity``
+  (repetitive texture), the second peak being the best outside the peak's lobe;
+- left-right inconsistent: the right window at the (integer) match, searched
+  back along the left image's row over the same disparity range, lands more
+  than ``max_lr_diff_px`` from the forward disparity (an occlusion, or a left
+  point that only looks like the right one: its own conjugate is hidden);
+- near a depth edge (shifted windows, Fusiello, Roberto & Trucco 1997,
+  "Efficient stereo with multiple windowing", CVPR; Kang, Szeliski & Chai
+  2001, "Handling occlusions in dense multi-view stereo", CVPR):
+  ``shift_window_px`` x ``shift_window_px`` windows (default 9, same relative
+  Gaussian weight) centred ``shift_px`` (4) px from the pixel, both ways along
+  u, v and the two diagonals, the pixel still inside each, are matched over
+  the same strip. On a smooth surface, slanted or not, two opposite windows'
+  disparities d+ and d- and the match's d0 lie on a line: d+ + d- - 2 d0 ~ 0.
+  Near a depth edge the windows that reach across it find the other surface
+  and those that stay on one side find that side's disparity, so the second
+  difference is about the disparity step. A line whose two windows both
+  determine their own disparity (textured, peak >= ``min_score``, not on the
+  range or band edge, not ambiguous; otherwise the line abstains) and whose
+  |second difference| exceeds ``max_shift_curvature_px`` (3 px) refuses the
+  match: the windows around the pixel do not determine its disparity. This
+  is what catches "fattening": a background pixel within ~4 px of a strongly
+  textured foreground, whose centred windows (15 x 15 and 9 x 9) and
+  back-match all agree on the foreground's disparity. It refuses correct
+  pixels next to depth edges too (on either side: windows alone cannot tell
+  which side the pixel is on);
+- the peak is not a proper 2D maximum (H not negative definite, or the fit
+  leaves the 3 x 3 cell: a linear feature whose position along itself is
+  undetermined), or the subpixel refinement does not converge.
+
+The consistency checks are what allow the looser ``min_score`` (0.7, was
+0.8), ``max_ambiguity`` (0.97, was 0.9) and ``min_texture`` (2, was 4)
+defaults. Measured by bench/calibrate_matcher.py at 1000 seeded random
+pixels each (results in bench/results/matcher_calibration.json), before the
+consistency checks (git 26f8836) -> second window and back-match -> and the
+shifted windows (now): Middlebury Motorcycle answered 49 % -> 65 % -> 60 %,
+blunders (> 3 px) 3.3 % -> 2.8 % -> 1.2 % of the answers, > 1 px 7.6 % ->
+7.2 % -> 4.8 %; Middlebury Aloe (held out) 52 % -> 62 % -> 57 %, blunders
+1.0 % -> 0.3 % -> 0; the real Karlsruhe drive (held out) 36 % -> 42 % ->
+36 %. ``max_shift_curvature_px`` was chosen on Motorcycle alone (the sweep
+is in the results: 5, 4, 3, 2.5, 2 px give blunder rates 1.8, 1.6, 1.2,
+1.2, 1.0 % at 61.5, 61.2, 59.8, 59.2, 58.1 % answered; 3 px is the last
+step that pays). What still passes: a pixel 0-1 px from the edge, where
+every window that contains the pixel also contains the foreground's
+intensity edge and all of them agree on the foreground (Motorcycle (564,
+227), 31.6 px off); a pixel whose background-side window is too weak to
+speak (abstains); thin structures narrower than the shift. 
+``Match.disagreement_px`` (the larger of the second window's and the
+back-match's disparity differences, integer peak + parabola) and
+``Match.shift_curvature_px`` (the largest |second difference| of the
+shifted windows) flag the borderline cases; they do not enter
+``sigma_px``.
+
+Precision: ``Match.sigma_px``
+-----------------------------
+The standard result for the precision of digital correlation and least
+squares matching under white noise (Forstner, W., 1982: "On the geometric
+precision of digital correlation", International Archives of Photogrammetry
+24(3), 176-189; Ackermann, F., 1984: "Digital image correlation: performance
+and potential application in photogrammetry", Photogrammetric Record 11(64),
+429-439) is
+
+    sigma_u^2 = sigma_n^2 / (N var(g_u)) = (1/N) ((1 - rho) / rho) var(g) / var(g_u)
+
+for N pixels, signal g with derivative g_u and correlation coefficient rho
+(signal-to-noise ratio^2 = rho / (1 - rho)). Near its peak the NCC surface is
+rho (1 - 1/2 d' C d) with C = cov(grad g) / var(g), so its measured Hessian
+is H = -rho C. With the noise in *both* images (twice the variance in their
+difference), the Gaussian weights (N -> N_eff = (sum w)^2 / sum w^2) and u
+marginalised over v, in the measured quantities:
+
+    sigma_noise_px^2 = 2 (1 - rho) / N_eff * [(-H)^-1]_uu
+
+(``Match.sigma_noise_px``; rho and H from the refined peak). On synthetic
+pairs (a band-limited random texture, an exact subpixel shift, independent
+white noise in both images) the RMS of error / sigma_noise_px is 1.05-1.25.
+
+Real pairs are not white-noise copies of each other: slanted surfaces distort
+the window, depth edges cut it, exposure and resampling differ, and these
+errors are correlated over the window, so the white-noise figure is several
+times too optimistic. The reported sigma is
+
+    sigma_px = sqrt((SIGMA_SCALE * sigma_noise_px)^2 + SIGMA_FLOOR_PX^2)
+
+with both constants fitted out of sample by bench/calibrate_matcher.py:
+maximum likelihood of a Gaussian of this sigma plus a uniform blunder
+component, on 1000 seeded random non-occluded pixels of the Middlebury 2014
+Motorcycle pair (quarter size; search range of a point 1 m away, as the
+measurement service uses), and reported on the pairs not used to fit
+(fitted before the shifted windows; refitted with them the same way: 5.85,
+0.102 px, within 3 %, so left as they are). On Middlebury 2006 Aloe (full
+size, integer GT: its rounding, 1/12 px^2, added to sigma^2) 96.0 % of the
+answers are within 1.96 sigma_px and the RMS of error / sigma is 1.02 for
+|error| <= 3 px; the reverse fit (on Aloe: 4.2, 0.26 px) gives 92.3 % on
+Motorcycle, whose remaining 1.2 % blunders and 3.7 % 1-3 px errors at depth
+edges no sigma model of the match itself predicts (in-sample 90.3 %, 88.8 %
+without the shifted windows). On rendered street scenes with blur and noise
+sigma_px is conservative (99.7 % within 1.96 sigma, RMS 0.42); on the real
+Karlsruhe drive the y-parallax about each pair's median, with sigma_px as
+its sigma, gives 97.2 %. ``sigma_px`` describes correct matches; blunders
+are what the refusals are for. Treat the constants as a calibration to be
+redone for a very different camera.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from scipy import ndimage
+
+from mri3d.errors import GeometryError, InputError
+
+MIN_TEXTURE = 2.0
+"""Default minimum weighted grey-level std of the template (grey levels of the image, e.g. 8-bit)."""
+
+SIGMA_SCALE = 6.0
+"""Factor on the white-noise precision for real pairs (bench/calibrate_matcher.py, fitted on Motorcycle)."""
+
+SIGMA_FLOOR_PX = 0.10
+"""Floor of the match precision for real pairs, pixels (bench/calibrate_matcher.py, fitted on Motorcycle)."""
+
+MIN_SCORE = 0.7
+"""Default minimum NCC of the peak (the consistency checks guard what a lower score lets through)."""
+
+MAX_AMBIGUITY = 0.97
+"""Default largest ratio of the second-best to the best NCC peak along the line (repetitive texture)."""
+
+CHECK_WINDOW_PX = 9
+"""Default side of the second, smaller window whose match must agree with the main window's (pixels)."""
+
+MAX_LR_DIFF_PX = 1.0
+"""Default largest difference of the right-to-left back-match's disparity from the match's (pixels)."""
+
+SHIFT_WINDOW_PX = 9
+"""Default side of the shifted windows of the depth-edge check (pixels; odd)."""
+
+SHIFT_PX = 4
+"""Default shift of the shifted windows' centres from the pixel, pixels (the pixel stays inside each window)."""
+
+MAX_SHIFT_CURVATURE_PX = 3.0
+"""Default largest second difference of the shifted windows' disparities across the pixel (pixels; chosen on
+Motorcycle by bench/calibrate_matcher.py)."""
+
+REFINE_ITERATIONS = 5
+"""At most this many Newton steps of the subpixel peak on resampled right windows (0: none)."""
+
+REFINE_SPACING_PX = 0.5
+"""Spacing of the 3 x 3 NCC samples of the refinement, pixels."""
+
+FIELD = "uv_left_rect"
+
+
+@dataclass(frozen=True)
+class Match:
+    """A conjugate point found in the right rectified image (pixels of the rectified frame)."""
+
+    uv_right_rect: np.ndarray   # (2,) subpixel, rectified frame
+    disparity_px: float         # u_left - u_right (rectified)
+    y_parallax_px: float        # v_left - v_right (rectified): the vertical parallax measured by the match
+    score: float                # NCC at the (subpixel) peak, in [-1, 1]
+    second_score: float         # best NCC outside the peak's lobe (ambiguity), integer positions; -1 if none
+    sigma_px: float             # predicted 1-sigma of the match position along the epipolar line (pixels)
+    sigma_noise_px: float = float("nan")  # the white-noise (Forstner) part alone, before SIGMA_SCALE and the floor
+    disagreement_px: float = 0.0  # largest |disparity difference| of the second window and the back-match (pixels)
+    shift_curvature_px: float = 0.0  # largest |second difference| of the shifted windows' disparities (pixels)
+
+
+# ---- input checks -------------------------------------------------------------------------
+
+
+def _check_image(image, field: str) -> np.ndarray:
+    if not isinstance(image, np.ndarray):
+        raise InputError("must be a numpy image array", field)
+    if image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[2] not in (1, 3, 4)):
+        raise InputError(f"must be (H, W) grey or (H, W, 1|3|4) colour, not shape {image.shape}", field)
+    if image.dtype not in (np.uint8, np.uint16, np.float32, np.float64):
+        raise InputError(f"must be uint8, uint16, float32 or float64, not {image.dtype}", field)
+    if image.shape[0] < 3 or image.shape[1] < 3:
+        raise InputError(f"is too small ({image.shape[1]} x {image.shape[0]} px)", field)
+    return image
+
+
+def _finite_number(x, field: str) -> float:
+    try:
+        x = float(x)
+    except (TypeError, ValueError):
+        raise InputError("must be a number", field) from None
+    if not math.isfinite(x):
+        raise InputError("must be finite", field)
+    return x
+
+
+def _check_int(x, field: str, lo: int) -> int:
+    if isinstance(x, bool) or not isinstance(x, (int, np.integer)) or x < lo:
+        raise InputError(f"must be an integer >= {lo}", field)
+    return int(x)
+
+
+def _gray(patch: np.ndarray) -> np.ndarray:
+    """float32 grey copy of an image region."""
+    if patch.ndim == 3:
+        if patch.shape[2] == 1:
+            patch = patch[:, :, 0]
+        else:
+            code = cv2.COLOR_BGR2GRAY if patch.shape[2] == 3 else cv2.COLOR_BGRA2GRAY
+            patch = cv2.cvtColor(np.ascontiguousarray(patch).astype(np.float32), code)
+    return np.ascontiguousarray(patch, dtype=np.float32)
+
+
+def gaussian_mask(window_px: int, weight_sigma_px: float) -> np.ndarray | None:
+    """The matchTemplate mask whose square is a Gaussian of sigma ``weight_sigma_px`` (None: unweighted)."""
+    if weight_sigma_px == 0:
+        return None
+    r = np.arange(window_px, dtype=np.float64) - window_px // 2
+    m = np.exp(-(r[:, None] ** 2 + r[None, :] ** 2) / (4.0 * weight_sigma_px ** 2))
+    return m.astype(np.float32)
+
+
+# ---- the match ----------------------------------------------------------------------------
+
+
+def match_point(left_rect, right_rect, uv_left_rect, window_px=15, min_disparity_px=0.0, max_disparity_px=None,
+                band_px=2, min_score=MIN_SCORE, max_ambiguity=MAX_AMBIGUITY, min_texture=MIN_TEXTURE,
+                weight_sigma_px=None, check_window_px=CHECK_WINDOW_PX, max_lr_diff_px=MAX_LR_DIFF_PX,
+                shift_window_px=SHIFT_WINDOW_PX, shift_px=SHIFT_PX,
+                max_shift_curvature_px=MAX_SHIFT_CURVATURE_PX) -> Match:
+    """Find the conjugate of the left rectified pixel ``uv_left_rect`` (u, v) in the right rectified image.
+
+    ``window_px``: odd side of the correlation window. Disparities searched:
+    ``min_disparity_px .. max_disparity_px`` (``None``: up to the image border),
+    rows ``v +- band_px``. ``min_score`` (NCC), ``max_ambiguity`` (second /
+    best score) and ``min_texture`` (weighted grey-level std of the template,
+    in the image's grey levels) are the refusal thresholds;
+    ``weight_sigma_px`` the Gaussian weight's sigma (``None``: window/4,
+    ``0``: unweighted). ``check_window_px``: odd side of the second, smaller
+    window whose best match must agree with the main one within 1 px
+    (``None``: no check). ``max_lr_diff_px``: largest disparity difference,
+    pixels, between the match and its right-to-left back-match (``None``: no
+    check). ``shift_window_px`` x ``shift_window_px`` windows whose centres are
+    shifted by ``shift_px`` (u, v and diagonals, both ways) from the pixel are
+    matched too; the second difference of their disparities across the pixel
+    must stay within ``max_shift_curvature_px`` (``None``: no check). See the
+    module docstring for the method, the refusals and ``sigma_px``.
+
+    Raises ``InputError`` for unusable arguments and ``GeometryError`` for a
+    match that cannot be trusted.
+    """
+    left = _check_image(left_rect, "left_rect")
+    right = _check_image(right_rect, "right_rect")
+    try:
+        uv = np.asarray(uv_left_rect, dtype=float).reshape(-1)
+    except (TypeError, ValueError):
+        raise InputError("must be a pixel (u, v)", FIELD) from None
+    if uv.shape != (2,) or not np.all(np.isfinite(uv)):
+        raise InputError("must be a finite pixel (u, v)", FIELD)
+    u, v = float(uv[0]), float(uv[1])
+    hL, wL = left.shape[:2]
+    hR, wR = right.shape[:2]
+    window_px = _check_int(window_px, "window_px", 3)
+    if window_px % 2 == 0:
+        raise InputError("must be odd", "window_px")
+    band_px = _check_int(band_px, "band_px", 0)
+    dmin = _finite_number(min_disparity_px, "min_disparity_px")
+    dmax = None if max_disparity_px is None else _finite_number(max_disparity_px, "max_disparity_px")
+    if dmax is not None and dmax < dmin:
+        raise InputError(f"must be >= min_disparity_px ({dmin:g})", "max_disparity_px")
+    min_score = _finite_number(min_score, "min_score")
+    if not 0 < min_score <= 1:
+        raise InputError("must be in (0, 1]", "min_score")
+    max_ambiguity = _finite_number(max_ambiguity, "max_ambiguity")
+    if not 0 < max_ambiguity <= 1:
+        raise InputError("must be in (0, 1]", "max_ambiguity")
+    min_texture = _finite_number(min_texture, "min_texture")
+    if min_texture < 0:
+        raise InputError("must be >= 0", "min_texture")
+    if check_window_px is not None:
+        check_window_px = _check_int(check_window_px, "check_window_px", 3)
+        if check_window_px % 2 == 0 or check_window_px >= window_px:
+            raise InputError(f"must be odd and smaller than window_px ({window_px})", "check_window_px")
+    if max_lr_diff_px is not None:
+        max_lr_diff_px = _finite_number(max_lr_diff_px, "max_lr_diff_px")
+        if max_lr_diff_px <= 0:
+            raise InputError("must be > 0 (None: no left-right check)", "max_lr_diff_px")
+    if max_shift_curvature_px is not None:
+        max_shift_curvature_px = _finite_number(max_shift_curvature_px, "max_shift_curvature_px")
+        if max_shift_curvature_px <= 0:
+            raise InputError("must be > 0 (None: no shifted-window check)", "max_shift_curvature_px")
+        shift_window_px = _check_int(shift_window_px, "shift_window_px", 3)
+        if shift_window_px % 2 == 0:
+            raise InputError("must be odd", "shift_window_px")
+        shift_px = _check_int(shift_px, "shift_px", 1)
+        if shift_px > shift_window_px // 2:
+            raise InputError(f"must be <= {shift_window_px // 2} (half the shifted window: the pixel stays inside it)",
+                             "shift_px")
+    if weight_sigma_px is None:
+        weight_sigma_px = window_px / 4.0
+    weight_sigma_px = _finite_number(weight_sigma_px, "weight_sigma_px")
+    if weight_sigma_px < 0:
+        raise InputError("must be >= 0 (0: unweighted)", "weight_sigma_px")
+
+    hw = window_px // 2
+    u0, v0 = math.floor(u + 0.5), math.floor(v + 0.5)
+    if not (-0.5 <= u < wL - 0.5 and -0.5 <= v < hL - 0.5):  # e.g. a raw pixel cut off by the rectification
+        raise GeometryError(f"({u:.2f}, {v:.2f}) is outside the {wL} x {hL} left image", FIELD)
+    if u0 - hw < 0 or u0 + hw > wL - 1 or v0 - hw < 0 or v0 + hw > hL - 1:
+        raise GeometryError(f"the {window_px} x {window_px} px window around ({u:.1f}, {v:.1f}) is not inside "
+                            f"the {wL} x {hL} left image", FIELD)
+    template = _gray(left[v0 - hw:v0 + hw + 1, u0 - hw:u0 + hw + 1])
+    if not np.all(np.isfinite(template)):
+        raise InputError("has non-finite values in the window", "left_rect")
+    mask = gaussian_mask(window_px, weight_sigma_px)
+    w = np.ones_like(template) if mask is None else mask.astype(np.float32) ** 2
+    w_mean = float((w * template).sum() / w.sum())
+    texture = float(np.sqrt((w * (template - w_mean) ** 2).sum() / w.sum()))
+    if texture < min_texture:
+        raise GeometryError(f"too little texture: the window's grey-level std is {texture:.2f} < min_texture "
+                            f"{min_texture:g}", FIELD)
+
+    # Search strip: right-window centres (c, r), disparity d = u0 - c.
+    d_lo = math.ceil(dmin - 1e-9)
+    d_hi = math.floor(dmax + 1e-9) if dmax is not None else u0 - hw
+    cmin, cmax = max(u0 - d_hi, hw), min(u0 - d_lo, wR - 1 - hw)
+    rmin, rmax = max(v0 - band_px, hw), min(v0 + band_px, hR - 1 - hw)
+    if rmin > rmax or v0 < rmin or v0 > rmax:
+        raise GeometryError(f"the window at row {v0} does not fit in the {wR} x {hR} right image", FIELD)
+    if cmax - cmin < 2:
+        raise GeometryError(f"the disparity range [{dmin:g}, {'border' if dmax is None else f'{dmax:g}'}] px leaves "
+                            f"{max(cmax - cmin + 1, 0)} window positions inside the right image (3 needed)", FIELD)
+    strip = _gray(right[rmin - hw:rmax + hw + 1, cmin - hw:cmax + hw + 1])
+    if not np.all(np.isfinite(strip)):
+        raise InputError("has non-finite values in the search strip", "right_rect")
+    ncc = _valid_ncc(cv2.matchTemplate(strip, template, cv2.TM_CCOEFF_NORMED, mask=mask))
+    n_rows, n_cols = ncc.shape
+    # Candidates: the rows strictly inside the band (a peak on its edge rows may lie beyond them).
+    top = 1 if n_rows >= 3 else 0
+    inner = ncc[top:n_rows - top]
+    i, j = (int(k) for k in np.unravel_index(int(np.argmax(inner)), inner.shape))
+    i += top
+    score = float(ncc[i, j])
+    d_peak = u0 - (cmin + j)
+
+    if j == 0 or j == n_cols - 1:
+        at_image = (u0 - d_hi <= hw) if j == 0 else (u0 - d_lo >= wR - 1 - hw)
+        limit = "the right image border" if at_image else "the disparity limit"
+        raise GeometryError(f"the correlation peak (score {score:.3f}) is on the edge of the search range at "
+                            f"disparity {d_peak} px ({limit}): the match may lie outside it", FIELD)
+    edge_rows = [k for k in (i - 1, i + 1) if top and k in (0, n_rows - 1)]
+    rising = [k for k in edge_rows if ncc[k, j - 1:j + 2].max() > score]
+    if n_rows == 2 or rising:
+        dy = v0 - (rmin + (rising[0] if rising else i))
+        raise GeometryError(f"the correlation peak (score {score:.3f}) is on the edge of the +-{band_px} px row band "
+                            f"(y-parallax {dy} px): linear texture, or the pair is not rectified that well", FIELD)
+    if score < min_score:
+        raise GeometryError(f"weak match: peak score {score:.3f} < min_score {min_score:g}", FIELD)
+
+    profile = inner.max(axis=0)
+    d_forward = u0 - (cmin + j + _parabola_offset(profile, j))   # the integer peak + a parabola, for the checks
+    disagreement = 0.0
+    if check_window_px is not None:
+        d_small = _check_second_window(strip, template, ncc, (i, j), check_window_px, weight_sigma_px / window_px,
+                                       u0 - cmin)
+        disagreement = abs(d_small - d_forward)
+    second = _check_ambiguity(profile, j, score, u0 - cmin, max_ambiguity)
+    if max_lr_diff_px is not None:
+        d_back = _check_left_right(left, right, (cmin + j, rmin + i), d_forward, (d_lo, d_hi), window_px, band_px,
+                                   mask, max_lr_diff_px)
+        disagreement = max(disagreement, abs(d_back - d_forward))
+    curvature = 0.0
+    if max_shift_curvature_px is not None:
+        curvature = _check_shifted_windows(left, right, (u0, v0), d_forward, (d_lo, d_hi), band_px, shift_window_px,
+                                           shift_px, weight_sigma_px / window_px, max_shift_curvature_px, min_score,
+                                           max_ambiguity, min_texture)
+
+    # Subpixel peak: the quadratic through the matchTemplate samples, then refined on resampled windows.
+    two_d = n_rows >= 3
+    f3 = ncc[i - 1:i + 2, j - 1:j + 2] if two_d else ncc[i:i + 1, j - 1:j + 2]
+    step, c_uu, rho = _quadratic_peak(f3, score)
+    if np.any(np.abs(step) > 1.0):
+        raise GeometryError(f"the correlation peak (score {score:.3f}) is not a 2D maximum: the quadratic fit puts it "
+                            f"({step[0]:+.2f}, {step[1]:+.2f}) px away (a linear feature)", FIELD)
+    x0, y0 = cmin + j, rmin + i
+    x, y = x0 + step[0], y0 + step[1]
+    resampler = _Resampler(right, x0, y0, hw + 8) if REFINE_ITERATIONS else None
+    for _ in range(REFINE_ITERATIONS):
+        f3 = _ncc_around(resampler, template, mask, x, y, two_d, REFINE_SPACING_PX)
+        step, c_uu, rho = _quadratic_peak(f3, score)
+        step = np.clip(step, -1.0, 1.0) * REFINE_SPACING_PX
+        c_uu *= REFINE_SPACING_PX ** 2
+        x, y = x + step[0], y + step[1]
+        if abs(x - x0) > 1.0 or abs(y - y0) > 1.0:
+            raise GeometryError(f"the correlation peak (score {score:.3f}) is not a 2D maximum: the subpixel fit moves "
+                                f"it ({x - x0:+.2f}, {y - y0:+.2f}) px from the best sample (a linear feature)", FIELD)
+        if max(abs(step[0]), abs(step[1])) < 1e-3:
+            break
+    else:
+        if REFINE_ITERATIONS and max(abs(step[0]), abs(step[1])) > 0.02:
+            raise GeometryError(f"the subpixel fit of the correlation peak (score {score:.3f}) does not converge "
+                                f"(last step {max(abs(step[0]), abs(step[1])):.3f} px)", FIELD)
+
+    if rho < min_score:
+        raise GeometryError(f"weak match: score {rho:.3f} at the subpixel peak < min_score {min_score:g}", FIELD)
+
+    n_eff = float(w.sum() ** 2 / (w ** 2).sum())
+    sigma_noise = math.sqrt(2.0 * max(1.0 - rho, 0.0) / n_eff * c_uu)
+    sigma = math.hypot(SIGMA_SCALE * sigma_noise, SIGMA_FLOOR_PX)
+
+    u_r = x + (u - u0)
+    v_r = y + (v - v0)
+    return Match(uv_right_rect=np.array([u_r, v_r]), disparity_px=float(u - u_r), y_parallax_px=float(v - v_r),
+                 score=rho, second_score=second, sigma_px=sigma, sigma_noise_px=sigma_noise,
+                 disagreement_px=disagreement, shift_curvature_px=curvature)
+
+
+# ---- consistency checks -------------------------------------------------------------------
+
+
+def _parabola_offset(profile: np.ndarray, j: int) -> float:
+    """Subpixel offset (samples, within +-0.5) of the parabola through profile[j-1:j+2]; 0 at an end or a flat top."""
+    if j <= 0 or j >= len(profile) - 1:
+        return 0.0
+    a, b, c = profile[j - 1], profile[j], profile[j + 1]
+    curvature = a - 2.0 * b + c
+    return float(np.clip(0.5 * (a - c) / curvature, -0.5, 0.5)) if curvature < 0 else 0.0
+
+
+def _check_ambiguity(profile: np.ndarray, j: int, score: float, d_of_col0: int, max_ambiguity: float) -> float:
+    """Best NCC outside the peak's lobe (walk down to the local minima on either side); refuse above the ratio.
+
+    ``profile``: best NCC per column of the search strip (integer disparity ``d_of_col0 - column``).
+    """
+    n_cols = len(profile)
+    lo = hi = j
+    while lo > 0 and profile[lo - 1] < profile[lo]:
+        lo -= 1
+    while hi < n_cols - 1 and profile[hi + 1] < profile[hi]:
+        hi += 1
+    outside = (np.arange(n_cols) < lo) | (np.arange(n_cols) > hi)
+    if not outside.any():
+        return -1.0
+    k = int(np.argmax(np.where(outside, profile, -np.inf)))
+    second = float(profile[k])
+    if second / score > max_ambiguity:
+        raise GeometryError(f"ambiguous match: second peak {second:.3f} at disparity {d_of_col0 - k} px vs "
+                            f"{score:.3f} at {d_of_col0 - j} px (ratio {second / score:.3f} > max_ambiguity "
+                            f"{max_ambiguity:g})", FIELD)
+    return second
+
+
+def _check_second_window(strip: np.ndarray, template: np.ndarray, ncc: np.ndarray, peak: tuple[int, int],
+                         small_px: int, weight_ratio: float, d_of_col0: int) -> float:
+    """Refuse when the centre ``small_px`` x ``small_px`` part of the template finds its best match elsewhere.
+
+    A window straddling a depth edge is pulled to the disparity of the stronger texture; a smaller window
+    centred on the same pixel sees less of the other surface. Both search the same strip and rows; the
+    integer peaks must agree within 1 px in u and v. ``weight_ratio``: Gaussian weight sigma / window side.
+    Returns the small window's disparity (integer peak + parabola, pixels).
+    """
+    margin = (template.shape[0] - small_px) // 2
+    small = np.ascontiguousarray(template[margin:margin + small_px, margin:margin + small_px])
+    sub = np.ascontiguousarray(strip[margin:strip.shape[0] - margin, margin:strip.shape[1] - margin])
+    weights = gaussian_mask(small_px, weight_ratio * small_px) if weight_ratio > 0 else None
+    ncc_small = _valid_ncc(cv2.matchTemplate(sub, small, cv2.TM_CCOEFF_NORMED, mask=weights))
+    i2, j2 = (int(k) for k in np.unravel_index(int(np.argmax(ncc_small)), ncc_small.shape))
+    i, j = peak
+    if abs(j2 - j) > 1 or abs(i2 - i) > 1:
+        raise GeometryError(f"window sizes disagree: the {small_px} x {small_px} px window matches best at disparity "
+                            f"{d_of_col0 - j2} px (NCC {ncc_small[i2, j2]:.3f}), the {template.shape[0]} x "
+                            f"{template.shape[0]} px window at {d_of_col0 - j} px (NCC {ncc[i, j]:.3f}; "
+                            f"row offset {i2 - i:+d}): the window may straddle a depth edge", FIELD)
+    profile = ncc_small[i2]
+    return d_of_col0 - (j2 + _parabola_offset(profile, j2))
+
+
+def _check_left_right(left: np.ndarray, right: np.ndarray, cr: tuple[int, int], d_forward: float,
+                      d_range: tuple[int, int], window_px: int, band_px: int, mask, max_diff_px: float) -> float:
+    """Match the right window at integer (c, r) back into the left image; refuse if it does not return.
+
+    The back search covers left columns ``c + d`` for the same integer disparities ``d_range`` and rows
+    ``r +- band_px``; its peak disparity (parabola subpixel) must be within ``max_diff_px`` of
+    ``d_forward`` (the forward match's disparity at the same integer positions, pixels). Returns the
+    back-match's disparity (``d_forward`` when there is no room to search back).
+    """
+    c, r = cr
+    hw = window_px // 2
+    hL, wL = left.shape[:2]
+    back_template = _gray(right[r - hw:r + hw + 1, c - hw:c + hw + 1])
+    cmin, cmax = max(c + d_range[0], hw), min(c + d_range[1], wL - 1 - hw)
+    rmin, rmax = max(r - band_px, hw), min(r + band_px, hL - 1 - hw)
+    if cmax - cmin < 2 or rmin > rmax:
+        return d_forward  # no room to search back (the forward peak is then at the image border: refused earlier)
+    strip = _gray(left[rmin - hw:rmax + hw + 1, cmin - hw:cmax + hw + 1])
+    profile = _valid_ncc(cv2.matchTemplate(strip, back_template, cv2.TM_CCOEFF_NORMED, mask=mask)).max(axis=0)
+    jb = int(np.argmax(profile))
+    d_back = cmin + jb + _parabola_offset(profile, jb) - c
+    if abs(d_back - d_forward) > max_diff_px:
+        raise GeometryError(f"left-right inconsistent: matched back from the right image at ({c}, {r}), the point "
+                            f"lands at disparity {d_back:.2f} px (NCC {profile[jb]:.3f}) instead of "
+                            f"{d_forward:.2f} px (|difference| {abs(d_back - d_forward):.2f} > max_lr_diff_px "
+                            f"{max_diff_px:g}): an occlusion or a depth edge", FIELD)
+    return d_back
+
+
+SHIFT_DIRECTIONS = ((1, 0), (0, 1), (1, 1), (1, -1))
+"""Lines through the pixel along which the shifted windows are placed (u, v), both ways."""
+
+
+def _shifted_window_disparity(left: np.ndarray, right: np.ndarray, uc: int, vc: int, d_range: tuple[int, int],
+                              band_px: int, size: int, weights, min_score: float, max_ambiguity: float,
+                              min_texture: float) -> float | None:
+    """Disparity (integer peak + parabola) of the ``size`` x ``size`` left window centred on (uc, vc), or None.
+
+    None (the window abstains) when the window is not inside the left image, its strip has no room, it has
+    too little texture, its peak is weak (< ``min_score``), on the edge of the search range or of the row
+    band, or ambiguous (second peak / best > ``max_ambiguity``): only a window that determines its own
+    disparity may speak against the match.
+    """
+    hw = size // 2
+    hL, wL = left.shape[:2]
+    hR, wR = right.shape[:2]
+    if uc - hw < 0 or uc + hw > wL - 1 or vc - hw < 0 or vc + hw > hL - 1:
+        return None
+    template = _gray(left[vc - hw:vc + hw + 1, uc - hw:uc + hw + 1])
+    w = np.ones_like(template) if weights is None else weights.astype(np.float32) ** 2
+    mean = float((w * template).sum() / w.sum())
+    if math.sqrt(float((w * (template - mean) ** 2).sum() / w.sum())) < min_texture:
+        return None
+    cmin, cmax = max(uc - d_range[1], hw), min(uc - d_range[0], wR - 1 - hw)
+    rmin, rmax = max(vc - band_px, hw), min(vc + band_px, hR - 1 - hw)
+    if cmax - cmin < 2 or rmin > rmax:
+        return None
+    strip = _gray(right[rmin - hw:rmax + hw + 1, cmin - hw:cmax + hw + 1])
+    ncc = _valid_ncc(cv2.matchTemplate(strip, template, cv2.TM_CCOEFF_NORMED, mask=weights))
+    top = 1 if ncc.shape[0] >= 3 else 0
+    inner = ncc[top:ncc.shape[0] - top]
+    i, j = (int(k) for k in np.unravel_index(int(np.argmax(inner)), inner.shape))
+    score = float(inner[i, j])
+    if score < min_score or j == 0 or j == inner.shape[1] - 1:
+        return None
+    if top and ((i == 0 and ncc[0, j - 1:j + 2].max() > score) or (i == inner.shape[0] - 1 and
+                                                                   ncc[-1, j - 1:j + 2].max() > score)):
+        return None
+    profile = inner.max(axis=0)
+    try:
+        _check_ambiguity(profile, j, score, 0, max_ambiguity)
+    except GeometryError:
+        return None
+    return uc - (cmin + j + _parabola_offset(profile, j))
+
+
+def _check_shifted_windows(left: np.ndarray, right: np.ndarray, uv0: tuple[int, int], d_forward: float,
+                           d_range: tuple[int, int], band_px: int, size: int, shift: int, weight_ratio: float,
+                           max_px: float, min_score: float, max_ambiguity: float, min_texture: float) -> float:
+    """Refuse a pixel whose disparity the windows around it do not determine (near a depth edge).
+
+    Windows of ``size`` x ``size`` px centred ``shift`` px from the pixel, both ways along u, v and the
+    diagonals, are matched over the same disparities and rows (Fusiello, Roberto & Trucco 1997; Kang,
+    Szeliski & Chai 2001: shiftable windows). On a smooth surface, slanted or not, the disparities
+    d+ and d- of two opposite windows and the match's d0 lie on a line: d+ + d- - 2 d0 ~ 0. Near a
+    depth edge the windows reaching across it find the other surface, and a window whose centre stays on
+    the pixel's own side finds that side's disparity, so the second difference is about the disparity
+    step. A line whose two windows both determine their disparity (see
+    :func:`_shifted_window_disparity`) and whose second difference exceeds ``max_px`` refuses the match.
+    Returns the largest |second difference| of the lines that could be tested (0 if none).
+    """
+    u0, v0 = uv0
+    weights = gaussian_mask(size, weight_ratio * size) if weight_ratio > 0 else None
+    worst = 0.0
+    for a, b in SHIFT_DIRECTIONS:
+        ends = [_shifted_window_disparity(left, right, u0 + sign * shift * a, v0 + sign * shift * b, d_range, band_px,
+                                          size, weights, min_score, max_ambiguity, min_texture) for sign in (1, -1)]
+        if ends[0] is None or ends[1] is None:
+            continue
+        second = ends[0] + ends[1] - 2.0 * d_forward
+        if abs(second) > max_px:
+            lo, hi = min(ends + [d_forward]), max(ends + [d_forward])
+            raise GeometryError(f"near a depth edge: {size} x {size} px windows shifted by +-({shift * a}, "
+                                f"{shift * b}) px find disparities {ends[0]:.1f} and {ends[1]:.1f} px, the match "
+                                f"{d_forward:.1f} px ({lo:.1f}..{hi:.1f} px; second difference {second:+.1f} px, "
+                                f"|.| > max_shift_curvature_px {max_px:g}): the pixel's disparity is not determined "
+                                "by the windows", FIELD)
+        worst = max(worst, abs(second))
+    return worst
+
+
+# ---- helpers ------------------------------------------------------------------------------
+
+
+def _valid_ncc(ncc: np.ndarray) -> np.ndarray:
+    """float64 NCC samples with the invalid ones set to -1.
+
+    Against a flat (e.g. saturated) right window OpenCV's masked ``TM_CCOEFF_NORMED`` divides by ~0 and
+    returns NaN, inf or huge finite values (1e308): none is a match. Samples a rounding error above 1 are
+    clipped to 1.
+    """
+    ncc = ncc.astype(np.float64)
+    ncc[~(np.abs(ncc) <= 1.0 + 1e-4)] = -1.0
+    return np.clip(ncc, -1.0, 1.0)
+
+
+def _quadratic_peak(f: np.ndarray, score: float) -> tuple[np.ndarray, float, float]:
+    """Peak of the quadratic through 3 x 3 (or 1 x 3) NCC samples centred on the best one.
+
+    Returns the step (du, dv) from the centre sample, ``[(-H)^-1]_uu`` and the NCC at the peak,
+    in units of the sample spacing. Refuses a peak that is not a maximum.
+    """
+    c = 0 if f.shape[0] == 1 else 1
+    gu = 0.5 * (f[c, 2] - f[c, 0])
+    Huu = f[c, 2] - 2.0 * f[c, 1] + f[c, 0]
+    if f.shape[0] == 3:
+        gv = 0.5 * (f[2, 1] - f[0, 1])
+        Hvv = f[2, 1] - 2.0 * f[1, 1] + f[0, 1]
+        Huv = 0.25 * (f[2, 2] - f[2, 0] - f[0, 2] + f[0, 0])
+        H = np.array([[Huu, Huv], [Huv, Hvv]])
+        g = np.array([gu, gv])
+        if not (Huu < 0 and np.linalg.det(H) > 0):
+            raise GeometryError(f"the correlation peak (score {score:.3f}) is not a 2D maximum (a linear feature: "
+                                "its position along itself is undetermined)", FIELD)
+        step = -np.linalg.solve(H, g)
+        c_uu = float(np.linalg.inv(-H)[0, 0])
+    else:
+        if not Huu < 0:
+            raise GeometryError(f"the correlation peak (score {score:.3f}) is flat along the row", FIELD)
+        g = np.array([gu])
+        step = np.array([-gu / Huu, 0.0])
+        c_uu = float(-1.0 / Huu)
+    rho = min(1.0, float(f[c, 1] + 0.5 * g @ step[:g.size]))
+    return step, c_uu, rho
+
+
+class _Resampler:
+    """Grey values of the right image at arbitrary subpixel positions (cubic B-spline, exact coordinates).
+
+    Not ``cv2.remap``: OpenCV quantises interpolation positions to 1/32 px, which
+    shows up as a +-0.03 px dither of the refined peak.
+    """
+
+    def __init__(self, right: np.ndarray, x: float, y: float, half: int):
+        hR, wR = right.shape[:2]
+        self.c0, self.r0 = max(int(x) - half, 0), max(int(y) - half, 0)
+        region = _gray(right[self.r0:min(int(y) + half + 1, hR), self.c0:min(int(x) + half + 1, wR)])
+        self.coeffs = ndimage.spline_filter(region.astype(np.float64), order=3, mode="mirror")
+
+    def patch(self, x: float, y: float, hw: int) -> np.ndarray:
+        g = np.arange(-hw, hw + 1, dtype=np.float64)
+        rows, cols = np.meshgrid(y - self.r0 + g, x - self.c0 + g, indexing="ij")
+        out = ndimage.map_coordinates(self.coeffs, [rows, cols], order=3, mode="mirror", prefilter=False)
+        return out.astype(np.float32)
+
+
+def _ncc_around(resampler: _Resampler, template: np.ndarray, mask, x: float, y: float, two_d: bool,
+                h: float) -> np.ndarray:
+    """NCC of the template at (x, y) + h {-1, 0, 1}^2 (or h {-1, 0, 1} x {0}) of the right image."""
+    hw = template.shape[0] // 2
+    offsets_v = (-h, 0.0, h) if two_d else (0.0,)
+    f = np.empty((len(offsets_v), 3))
+    for a, dv in enumerate(offsets_v):
+        for b, du in enumerate((-h, 0.0, h)):
+            patch = resampler.patch(x + du, y + dv, hw)
+            f[a, b] = float(cv2.matchTemplate(patch, template, cv2.TM_CCOEFF_NORMED, mask=mask)[0, 0])
+    return _valid_ncc(f)

@@ -1,0 +1,275 @@
+"""Grids condensed from chunked clouds, and the PLY / LAS / LAZ / GeoTIFF / PNG writers."""
+
+import re
+
+import numpy as np
+import pytest
+from pyproj import CRS, Transformer
+
+from mri3d.errors import InputError
+from mri3d.frames.geodesy import LocalFrame, crs_from_geodetic, geodetic_from_crs
+from mri3d.terrain.grid import ElevationGrid, VoxelGrid, local_tmerc, write_geotiff
+from mri3d.terrain.writers import PointCloudWriter, false_colour_by_height, plot_views, read_ply
+
+FRAME = LocalFrame(49.0110, 8.4160, 115.0)  # Karlsruhe; inside UTM zone 32
+
+
+def cloud(n=60_000, seed=1):
+    """A rough field with a ditch, positions far from round numbers, colours random."""
+    rng = np.random.default_rng(seed)
+    e = rng.uniform(-73.3, 91.7, n)
+    nn = rng.uniform(-40.1, 55.9, n)
+    z = 0.3 * np.sin(e / 7.0) + 0.02 * nn - 1.5 * (np.abs(e - 10) < 2) + rng.normal(0, 0.05, n)
+    rgb = rng.integers(0, 256, (n, 3), dtype=np.uint8)
+    return np.column_stack([e, nn, z + 123.456789]), rgb
+
+
+def chunks(n, seed):
+    """Random chunk boundaries over a random permutation of 0..n-1."""
+    rng = np.random.default_rng(seed)
+    order = rng.permutation(n)
+    cuts = np.sort(rng.choice(np.arange(1, n), 7, replace=False))
+    return np.split(order, cuts)
+
+
+# --- accumulation --------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_voxel_grid_chunked_equals_all_at_once_exactly(seed):
+    p, c = cloud()
+    whole = VoxelGrid(0.5, origin_enu=(-3.2, 7.1, 100.0))
+    whole.add(p, c)
+    parts = VoxelGrid(0.5, origin_enu=(-3.2, 7.1, 100.0))
+    for idx in chunks(len(p), seed):
+        parts.add(p[idx], c[idx])
+    a, b = whole.points(), parts.points()
+    for x, y in zip(a, b):
+        assert x.dtype == y.dtype and np.array_equal(x, y)  # bit for bit
+    # and the means are right: compare with a plain per-voxel computation
+    pos, rgb, count = a
+    assert count.sum() == len(p) and len(whole) == len(count)
+    key = np.floor((p - whole.origin_enu) / 0.5).astype(int)
+    _, inv, cnt = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    inv = inv.ravel()
+    ref = np.zeros((len(cnt), 3))
+    np.add.at(ref, inv, p)
+    ref /= cnt[:, None]
+    ref_rgb = np.zeros((len(cnt), 3))
+    np.add.at(ref_rgb, inv, c.astype(float))
+    ref_rgb = np.floor(ref_rgb / cnt[:, None] + 0.5)
+    order = np.lexsort(np.floor((pos - whole.origin_enu) / 0.5).T[::-1])
+    ref_order = np.lexsort(np.unique(key, axis=0).T[::-1])
+    assert np.array_equal(np.sort(count), np.sort(cnt))
+    assert np.abs(pos[order] - ref[ref_order]).max() < 1e-6
+    assert np.array_equal(rgb[order], ref_rgb[ref_order].astype(np.uint8))
+
+
+@pytest.mark.parametrize("seed", [0, 3])
+def test_elevation_grid_chunked_equals_all_at_once_and_bounds_grow(seed):
+    p, _ = cloud()
+    whole = ElevationGrid(2.0)
+    whole.add(p)
+    parts = ElevationGrid(2.0)
+    # chunks sorted west -> east so the bounds really grow as they come
+    by_east = np.argsort(p[:, 0])
+    first = by_east[: len(p) // 4]
+    parts.add(p[first])
+    w0 = parts.rasters()["transform"]
+    rest = by_east[len(p) // 4:]
+    for idx in chunks(len(rest), seed):
+        parts.add(p[rest[idx]])
+    a, b = whole.rasters(), parts.rasters()
+    assert a["transform"] == b["transform"]
+    assert b["min"].shape[1] > 2 * (np.ptp(p[first, 0]) // 2.0)  # grew eastwards
+    assert w0[0] == b["transform"][0]
+    for k in ("min", "max", "mean", "count"):
+        assert np.array_equal(a[k], b[k], equal_nan=True), k
+    # independent check of one cell, rows north -> south
+    west, north, cell = a["transform"]
+    e, n = 10.3, 20.9
+    r, col = int((north - n) // cell), int((e - west) // cell)
+    inside = (np.floor(p[:, 0] / 2) == np.floor(e / 2)) & (np.floor(p[:, 1] / 2) == np.floor(n / 2))
+    assert a["count"][r, col] == inside.sum() > 0
+    assert a["min"][r, col] == p[inside, 2].min() and a["max"][r, col] == p[inside, 2].max()
+    assert abs(a["mean"][r, col] - p[inside, 2].mean()) < 1e-6
+
+
+def test_grids_refuse_bad_input():
+    with pytest.raises(InputError):
+        VoxelGrid(0.0)
+    with pytest.raises(InputError):
+        VoxelGrid(1.0).add(np.zeros((3, 2)), np.zeros((3, 3), np.uint8))
+    with pytest.raises(InputError):
+        ElevationGrid(1.0).add(np.array([[0, 0, np.nan]]))
+    with pytest.raises(InputError):
+        ElevationGrid(1.0).rasters()
+
+
+# --- point cloud files ---------------------------------------------------------------------------
+
+def utm(p):
+    g = FRAME.geodetic_from_enu(p)
+    return crs_from_geodetic("EPSG:32632", g[:, 0], g[:, 1], g[:, 2])
+
+
+@pytest.mark.parametrize("crs", [None, "EPSG:32632"])
+def test_ply_round_trip(tmp_path, crs):
+    p, c = cloud(5000)
+    path = tmp_path / "c.ply"
+    with PointCloudWriter(path, FRAME, crs) as w:
+        for idx in np.array_split(np.arange(len(p)), 3):
+            w.write(p[idx], c[idx])
+    assert w.count == 5000
+    lines, body = read_ply(path)
+    assert lines[:2] == ["ply", "format binary_little_endian 1.0"]
+    assert "element vertex 00000000000000005000" in lines
+    assert any(line.startswith("comment frame enu origin lat_deg=49.011 lon_deg=8.416 h_m=115.0")
+               for line in lines)
+    crs_line = next(line for line in lines if line.startswith("comment crs "))
+    expected = p if crs is None else utm(p)
+    if crs is None:
+        assert "local ENU" in crs_line
+    else:
+        assert crs_line == "comment crs EPSG:32632"
+        wkt = next(line for line in lines if line.startswith("comment crs_wkt "))[len("comment crs_wkt "):]
+        assert CRS.from_wkt(wkt) == CRS("EPSG:32632")
+    assert np.array_equal(np.column_stack([body["x"], body["y"], body["z"]]), expected)
+    assert np.array_equal(np.column_stack([body["red"], body["green"], body["blue"]]), c)
+    assert path.stat().st_size == len(("\n".join(lines) + "\n").encode()) + 27 * 5000
+
+
+@pytest.mark.parametrize("suffix", ["las", "laz"])
+@pytest.mark.parametrize("crs", [None, "EPSG:32632"])
+def test_las_laz_round_trip(tmp_path, suffix, crs):
+    import laspy
+
+    p, c = cloud(5000)
+    path = tmp_path / f"c.{suffix}"
+    with PointCloudWriter(path, FRAME, crs) as w:
+        for idx in np.array_split(np.arange(len(p)), 4):
+            w.write(p[idx], c[idx])
+    assert w.close() == 5000
+    las = laspy.read(path)
+    assert str(las.header.version) == "1.4" and las.header.point_format.id == 7
+    assert np.allclose(las.header.scales, 0.001)
+    assert las.header.are_points_compressed == (suffix == "laz")
+    expected = p if crs is None else utm(p)
+    got = np.column_stack([las.x, las.y, las.z])
+    assert np.abs(got - expected).max() <= 0.0005 + 1e-9  # half the 1 mm scale
+    rgb16 = np.column_stack([las.red, las.green, las.blue])
+    assert np.array_equal(rgb16 >> 8, c) and np.array_equal(rgb16, c.astype(np.uint16) * 257)
+    want = CRS.from_proj4(local_tmerc(FRAME)) if crs is None else CRS(crs)
+    assert las.header.parse_crs() == want
+
+
+def test_failed_write_leaves_no_file(tmp_path):
+    path = tmp_path / "bad.ply"
+    with pytest.raises(InputError):
+        with PointCloudWriter(path, FRAME) as w:
+            w.write(np.zeros((2, 3)), np.zeros((2, 3), np.uint8))
+            w.write(np.zeros((2, 3)), np.zeros((3, 3), np.uint8))
+    assert not path.exists()
+    with pytest.raises(InputError):
+        PointCloudWriter(tmp_path / "x.xyz", FRAME)
+
+
+# --- GeoTIFF -------------------------------------------------------------------------------------
+
+def test_local_tmerc_equals_enu_within_a_millimetre_to_3_km():
+    t = Transformer.from_crs("EPSG:4979", local_tmerc(FRAME), always_xy=True)
+    ang = np.linspace(0, 2 * np.pi, 73)
+    for d, limit in [(1000, 1e-4), (3000, 1e-3)]:
+        enu = np.column_stack([d * np.cos(ang), d * np.sin(ang), np.zeros_like(ang)])
+        g = FRAME.geodetic_from_enu(enu)
+        x, y = t.transform(g[:, 1], g[:, 0])
+        assert np.hypot(x - enu[:, 0], y - enu[:, 1]).max() < limit
+    # with k = 1 it would not hold: the tangent plane sits 115 m above the ellipsoid
+    t1 = Transformer.from_crs("EPSG:4979", re.sub(r"\+k=\S+", "+k=1", local_tmerc(FRAME)),
+                              always_xy=True)
+    x, _ = t1.transform(*FRAME.geodetic_from_enu([[3000.0, 0, 0]])[0, [1, 0]])
+    assert abs(x - 3000.0) > 0.05
+
+
+def grid_with_block():
+    p, _ = cloud()
+    g = ElevationGrid(1.0)
+    g.add(p)
+    # a 3 x 3 m block of 140 m heights at ENU east 30..33, north 5..8
+    e, n = np.meshgrid(np.arange(30.25, 33, 0.5), np.arange(5.25, 8, 0.5))
+    g.add(np.column_stack([e.ravel(), n.ravel(), np.full(e.size, 140.0)]))
+    return g
+
+
+def test_geotiff_local_round_trip(tmp_path):
+    import rasterio
+
+    g = grid_with_block()
+    r = g.rasters()
+    path = write_geotiff(tmp_path / "dem.tif", g, FRAME, statistic="max")
+    with rasterio.open(path) as ds:
+        band = ds.read(1)
+        assert ds.dtypes[0] == "float32" and np.isnan(ds.nodata)
+        assert ds.descriptions[0].startswith("max ENU up")
+        west, north, cell = r["transform"]
+        assert tuple(ds.transform)[:6] == (cell, 0.0, west, 0.0, -cell, north)
+        assert CRS.from_wkt(ds.crs.to_wkt()) == CRS.from_proj4(local_tmerc(FRAME))
+        assert np.array_equal(band, r["max"].astype(np.float32), equal_nan=True)
+        row, col = ds.index(31.5, 6.5)  # ENU position in the block
+        assert band[row, col] == 140.0
+        row, col = ds.index(10.3, 20.9)
+        assert band[row, col] == np.float32(r["max"][int(north - 20.9), int(10.3 - west)])
+    with pytest.raises(InputError):
+        write_geotiff(tmp_path / "x.tif", g, FRAME, statistic="median")
+
+
+def test_geotiff_utm_resampled_by_cell_centres(tmp_path):
+    import rasterio
+
+    g = grid_with_block()
+    r = g.rasters()
+    path = write_geotiff(tmp_path / "dem_utm.tif", g, FRAME, crs="EPSG:32632", statistic="max")
+    with rasterio.open(path) as ds:
+        band = ds.read(1)
+        assert CRS.from_wkt(ds.crs.to_wkt()) == CRS("EPSG:32632")
+        assert ds.res == (1.0, 1.0) and ds.transform.c % 1.0 == 0 and ds.transform.f % 1.0 == 0
+        # the block centre, ENU (31.5, 6.5, 140), lands where pyproj puts it in UTM
+        x, y, h = utm(np.array([[31.5, 6.5, 140.0]]))[0]
+        row, col = ds.index(x, y)
+        assert abs(band[row, col] - h) < 1e-4  # 140 m ENU up -> ellipsoidal height
+        assert abs(h - (115.0 + 140.0)) < 0.01
+        # any output cell: its centre through pyproj into ENU names the source cell of its value
+        west, north, cell = r["transform"]
+        checked = 0
+        for row, col in [(10, 20), (40, 60), (70, 120), (90, 30)]:
+            cx, cy = ds.xy(row, col)
+            lat, lon, _ = geodetic_from_crs("EPSG:32632", np.array([[cx, cy, FRAME.h_m]]))[0]
+            e, n, _ = FRAME.enu_from_geodetic(lat, lon, FRAME.h_m)[0]
+            src = r["max"][int((north - n) // cell), int((e - west) // cell)]
+            if np.isfinite(src):
+                gg = FRAME.geodetic_from_enu([[e, n, src]])[0]
+                assert abs(band[row, col] - gg[2]) < 1e-4
+                checked += 1
+        assert checked >= 3
+    with pytest.raises(InputError):
+        write_geotiff(tmp_path / "geo.tif", g, FRAME, crs="EPSG:4326")
+
+
+# --- colour and pictures -------------------------------------------------------------------------
+
+def test_false_colour_is_monotonic_in_height():
+    z = np.random.default_rng(0).uniform(-5, 30, 2000)
+    rgb = false_colour_by_height(z).astype(float)
+    order = np.argsort(z)
+    lum = (0.2126 * rgb[:, 0] + 0.7152 * rgb[:, 1] + 0.0722 * rgb[:, 2])[order]
+    # 8-bit rounding may dip by less than one unit of red or blue; beyond that, never darker
+    assert np.diff(lum).min() > -0.75 and lum[-1] - lum[0] > 150
+    binned = [lum[i:i + 100].mean() for i in range(0, 2000, 100)]
+    assert np.all(np.diff(binned) > 0)
+    assert np.all(np.diff(rgb[order, 1]) >= 0)  # viridis green rises all the way
+    assert false_colour_by_height([1.0, 1.0]).shape == (2, 3)
+
+
+def test_plot_views_writes_png(tmp_path):
+    p, _ = cloud(250_000)
+    out = plot_views(p, false_colour_by_height(p[:, 2]), tmp_path / "views.png", "synthetic field")
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 10_000
