@@ -198,10 +198,8 @@ def image(image_id, db_path):
 @reports_errors
 def info(db_path):
     """Counts of what the database holds."""
-    from mri3d.db import records
-
     with open_store(db_path) as store:
-        echo_json({"db": str(Path(db_path).resolve()), **records.counts(store.db)})
+        echo_json({"db": str(Path(db_path).resolve()), **store.counts()})
 
 
 @main.command("map")

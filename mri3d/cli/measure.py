@@ -1,4 +1,4 @@
-"""Command line: measurement, check points, resection, relative orientation and audits. """
+"""Command line: measurement, check points, resection, relative orientation and audits."""
 
 from __future__ import annotations
 

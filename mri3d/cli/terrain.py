@@ -1,4 +1,4 @@
-"""Command line: terrain maps and rig design. """
+"""Command line: terrain maps and rig design."""
 
 from __future__ import annotations
 
@@ -17,10 +17,10 @@ def terrain():
 
 def only_drive(store) -> str:
     """The name of the database's only drive; InputError asking for --drive otherwise."""
-    drives = store.all("SELECT name FROM drive ORDER BY id")
+    drives = store.drive_names()
     if len(drives) != 1:
         raise InputError(f"name one of the {len(drives)} drives with --drive", "drive")
-    return drives[0]["name"]
+    return drives[0]
 
 
 def _box(text: str | None):
@@ -108,14 +108,13 @@ def _follow(store, drive, out_file, options, voxel_m, cell_m, grid_path, picture
     """Rebuild the map whenever the drive's pairs change, until stopped or idle; the last complete report."""
     import time
 
-    from mri3d.db import records
     from mri3d.terrain.maps import build_terrain, record_map
 
     report, seen, idle_since, waiting_said = None, None, time.monotonic(), False
     try:
         while True:
-            row = records.find_drive(store.db, drive)
-            count = store.db["pair"].count_where("drive_id = ?", [row["id"]]) if row else 0
+            row = store.find_drive(drive)
+            count = store.pair_count(row["id"]) if row else 0
             if count and count != seen:
                 report = build_terrain(store, drive, out_file, options, voxel_m, cell_m, grid_path, picture_path,
                                        progress=not as_json)
