@@ -30,6 +30,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import DegenerateGeometry, InvalidInput
+from .gauss_newton import gauss_newton
+from .so3 import skew
 
 _EPS = np.finfo(float).eps
 
@@ -184,22 +186,18 @@ def intersect(K, T_world_from_cam, uv_px, sigma_px=0.5, pose_covariance=None,
 
 def _gauss_newton(K, R, c, uv, w, X, max_iter):
     """Iterate X <- X + (A'WA)^-1 A'W v until the step is negligible; (X, steps)."""
-    step_m = np.inf
-    for iteration in range(1, max_iter + 1):
+    def linearize(X, iteration):
         uv_hat, z = _project(K, R, c, X)
         _require_in_front(z, f" during Gauss-Newton step {iteration}")
-        A = _jacobian_point(K, R, c, X, uv_hat, z).reshape(-1, 3)
-        AtW = A.T * w
-        try:
-            dX = np.linalg.solve(AtW @ A, AtW @ (uv - uv_hat).ravel())
-        except np.linalg.LinAlgError:
-            raise DegenerateGeometry("parallel_rays", "the normal matrix A'WA is singular") from None
+        return _jacobian_point(K, R, c, X, uv_hat, z).reshape(-1, 3), (uv - uv_hat).ravel()
+
+    def update(X, dX, iteration):
         X = X + dX
-        step_m = float(np.linalg.norm(dX))
-        if step_m < max(1e-12, 256 * _EPS * float(np.linalg.norm(X - c, axis=1).max())):
-            return X, iteration
-    raise DegenerateGeometry("not_converged", f"Gauss-Newton did not converge in {max_iter} steps; "
-                                              f"the last update was {step_m:.3g} m")
+        return X, float(np.linalg.norm(dX)), max(1e-12, 256 * _EPS * float(np.linalg.norm(X - c, axis=1).max()))
+
+    result = gauss_newton(linearize, update, X, max_iter, weights=w, singular_code="parallel_rays",
+                          singular_reason="the normal matrix A'WA is singular", step_unit="m")
+    return result.state, result.iterations
 
 
 def _project(K, R, c, X):
@@ -225,7 +223,7 @@ def _jacobian_pose(A, X_minus_c):
     B = np.zeros((2 * n, 6 * n))
     for i in range(n):
         B[2 * i:2 * i + 2, 6 * i:6 * i + 3] = -A[i]
-        B[2 * i:2 * i + 2, 6 * i + 3:6 * i + 6] = A[i] @ _skew(X_minus_c[i])
+        B[2 * i:2 * i + 2, 6 * i + 3:6 * i + 6] = A[i] @ skew(X_minus_c[i])
     return B
 
 
@@ -258,10 +256,6 @@ def _require_wide(angle_deg, min_angle_deg, where):
     if not angle_deg >= min_angle_deg:
         raise DegenerateGeometry("parallel_rays", f"the largest angle {where} is {angle_deg:.3g} deg, "
                                                   f"below min_angle_deg = {min_angle_deg:g}")
-
-
-def _skew(a):
-    return np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
 
 
 def _sym(M):

@@ -44,11 +44,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
 from .errors import DegenerateGeometry, InvalidInput
-from .intersection import _array, _skew, _sym
+from . import so3
+from .gauss_newton import gauss_newton
+from .intersection import _array, _sym
+from .so3 import skew
 
 MIN_POINTS = 8
 _STEP_TOL_RAD = 1e-9  # ~1e-6 px at f = 1000 px; the central-difference floor is ~1e-11
@@ -207,17 +209,13 @@ def _basis(d):
     return np.column_stack([b1, np.cross(d, b1)])
 
 
-def _exp(theta):
-    return cv2.Rodrigues(np.asarray(theta, float).reshape(3, 1))[0]
-
-
 def _perturb(R, d, p):
     d_new = d + _basis(d) @ p[3:5]
-    return _exp(p[:3]) @ R, d_new / np.linalg.norm(d_new)
+    return so3.exp(p[:3]) @ R, d_new / np.linalg.norm(d_new)
 
 
 def _sampson(xl, xr, Kl_inv, Kr_inv, R, d):
-    F = Kl_inv.T @ _skew(d) @ R @ Kr_inv
+    F = Kl_inv.T @ skew(d) @ R @ Kr_inv
     Fxr = xr @ F.T
     Ftxl = xl @ F
     num = np.sum(xl * Fxr, axis=1)
@@ -236,24 +234,18 @@ def _jacobian(xl, xr, Kl_inv, Kr_inv, R, d):
 
 
 def _gauss_newton(xl, xr, Kl_inv, Kr_inv, R, d, max_iter):
-    step = np.inf
-    for iteration in range(1, max_iter + 1):
-        e = _sampson(xl, xr, Kl_inv, Kr_inv, R, d)
-        J = _jacobian(xl, xr, Kl_inv, Kr_inv, R, d)
-        try:
-            p = np.linalg.solve(J.T @ J, -J.T @ e)
-        except np.linalg.LinAlgError:
-            raise DegenerateGeometry("singular_normal", "the normal matrix J'J is singular") from None
-        if not np.all(np.isfinite(p)):
-            raise DegenerateGeometry("singular_normal", "the normal matrix J'J is singular")
-        R, d = _perturb(R, d, p)
+    """Gauss-Newton on the Sampson distances (unit weights) until max |p| < 1e-9 rad; (R, d, steps)."""
+    def linearize(state, iteration):
+        return _jacobian(xl, xr, Kl_inv, Kr_inv, *state), -_sampson(xl, xr, Kl_inv, Kr_inv, *state)
+
+    def update(state, p, iteration):
+        R, d = _perturb(*state, p)
         U, _, Vt = np.linalg.svd(R)
-        R = U @ Vt
-        step = float(np.max(np.abs(p)))
-        if step < _STEP_TOL_RAD:
-            return R, d, iteration
-    raise DegenerateGeometry("not_converged", f"Gauss-Newton did not converge in {max_iter} steps; "
-                                              f"the last update was {step:.3g} rad")
+        return (U @ Vt, d), float(np.max(np.abs(p))), _STEP_TOL_RAD
+
+    result = gauss_newton(linearize, update, (R, d), max_iter, singular_code="singular_normal",
+                          singular_reason="the normal matrix J'J is singular", require_finite=True, step_unit="rad")
+    return (*result.state, result.iterations)
 
 
 # ---- input checks -----------------------------------------------------------------------------

@@ -34,8 +34,11 @@ import cv2
 import numpy as np
 
 from .errors import DegenerateGeometry, InvalidInput
-from .intersection import _array, _sigma, _skew, _sym
+from . import so3
+from .gauss_newton import gauss_newton
+from .intersection import _array, _sigma, _sym
 from .intersection import _require_in_front as _require_point_in_front
+from .so3 import skew
 
 _EPS = np.finfo(float).eps
 BAARDA_THRESHOLD = 3.29  # two-sided normal quantile for alpha = 0.001
@@ -153,20 +156,17 @@ def resect(K, uv_px, X_world, sigma_px=1.0, T_init=None, estimate_focal=False, m
     w = np.repeat(1.0 / sigma**2, 2)
 
     _require_in_front(_project(K, R, c, X_local)[1], " at the start")
-    step = np.inf
-    for iteration in range(1, max_iter + 1):
+
+    def linearize(state, iteration):
+        K, R, c = state
         uv_hat, z = _project(K, R, c, X_local)
         _require_in_front(z, f" during Gauss-Newton step {iteration}")
-        A = _design(K, R, c, X_local, uv_hat, z, estimate_focal)
-        AtW = A.T * w
-        N = AtW @ A
-        try:
-            dp = np.linalg.solve(N, AtW @ (uv - uv_hat).ravel())
-        except np.linalg.LinAlgError:
-            raise DegenerateGeometry("singular_normal", "the normal matrix A'WA is singular") from None
+        return _design(K, R, c, X_local, uv_hat, z, estimate_focal), (uv - uv_hat).ravel()
+
+    def update(state, dp, iteration):
+        K, R, c = state
         c = c + dp[:3]
-        R = _exp(dp[3:6]) @ R
-        R = _orthonormalise(R)
+        R = _orthonormalise(so3.exp(dp[3:6]) @ R)
         range_m = float(np.linalg.norm(X_local - c, axis=1).max())
         step = max(float(np.linalg.norm(dp[:3])), float(np.linalg.norm(dp[3:6])) * range_m)
         if estimate_focal:
@@ -175,12 +175,13 @@ def resect(K, uv_px, X_world, sigma_px=1.0, T_init=None, estimate_focal=False, m
                 raise DegenerateGeometry("not_converged", f"the focal length went to {f_new:.6g} px "
                                                           f"at Gauss-Newton step {iteration}")
             step = max(step, abs(dp[6]) / K[0, 0] * range_m)
+            K = K.copy()
             K[:2, :2] *= f_new / K[0, 0]
-        if step < max(1e-12, 256 * _EPS * range_m):
-            break
-    else:
-        raise DegenerateGeometry("not_converged", f"Gauss-Newton did not converge in {max_iter} steps; "
-                                                  f"the last update was {step:.3g} m")
+        return (K, R, c), step, max(1e-12, 256 * _EPS * range_m)
+
+    result = gauss_newton(linearize, update, (K, R, c), max_iter, weights=w, singular_code="singular_normal",
+                          singular_reason="the normal matrix A'WA is singular", step_unit="m")
+    (K, R, c), iteration = result.state, result.iterations
 
     uv_hat, z = _project(K, R, c, X_local)
     _require_in_front(z, " at the solution")
@@ -261,7 +262,7 @@ def robust_start(K, uv_px, X_world, reprojection_px=8.0, min_inlier_fraction=0.5
                                   flags=cv2.SOLVEPNP_ITERATIVE)
     if not ok:
         raise DegenerateGeometry("too_few_inliers", "cv2.solvePnP failed to refine the RANSAC pose")
-    R_cam_from_world = cv2.Rodrigues(rvec)[0]
+    R_cam_from_world = so3.exp(rvec.ravel())
     T = np.eye(4)
     T[:3, :3] = R_cam_from_world.T
     T[:3, 3] = origin - R_cam_from_world.T @ tvec.ravel()
@@ -286,22 +287,10 @@ def _design(K, R, c, X, uv, z, estimate_focal):
     D[:, :, 2] = -uv / z[:, None]
     Aj = np.einsum("nij,jk,lk->nil", D, K, R)          # d uv_j / d X_j = D K R'
     d = X - c
-    S = np.zeros((n, 3, 3))                            # [X_j - c]_x
-    S[:, 0, 1], S[:, 0, 2], S[:, 1, 2] = -d[:, 2], d[:, 1], -d[:, 0]
-    S[:, 1, 0], S[:, 2, 0], S[:, 2, 1] = d[:, 2], -d[:, 1], d[:, 0]
-    cols = [-Aj, np.einsum("nij,njk->nik", Aj, S)]
+    cols = [-Aj, np.einsum("nij,njk->nik", Aj, skew(d))]  # A_j [X_j - c]_x
     if estimate_focal:
         cols.append(((uv - K[:2, 2]) / K[0, 0])[:, :, None])
     return np.concatenate(cols, axis=2).reshape(2 * n, -1)
-
-
-def _exp(theta):
-    """Rodrigues: the rotation matrix Exp(theta)."""
-    angle = float(np.linalg.norm(theta))
-    W = _skew(theta)
-    if angle < 1e-8:
-        return np.eye(3) + W + 0.5 * W @ W
-    return np.eye(3) + np.sin(angle) / angle * W + (1 - np.cos(angle)) / angle**2 * W @ W
 
 
 def _orthonormalise(R):
