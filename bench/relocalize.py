@@ -51,7 +51,7 @@ import cv2
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path[:0] = [str(ROOT), str(ROOT / "tests"), str(ROOT / "bench")]
+sys.path[:0] = [str(ROOT), str(ROOT / "tests"), str(ROOT / "tests" / "relocalize"), str(ROOT / "bench")]
 os.environ.setdefault("GLOG_minloglevel", "2")  # COLMAP's progress log
 
 from mri3d.db.store import Store  # noqa: E402
@@ -126,6 +126,18 @@ def base_database(work: Path, views, pool_scenes: int = POOL_SCENES) -> tuple[Pa
     return path, time.perf_counter() - t0
 
 
+def _raw(path: Path):
+    """A direct sqlite-utils connection to a database file: the bench builds its sized copies by editing the
+    SQLite storage itself (bulk deletes and row copies that mri3d's Store interface deliberately lacks)."""
+    from sqlite_utils import Database
+
+    return Database(path)
+
+
+def _one(db, sql: str, params=()) -> dict | None:
+    return next(iter(db.query(sql, params)), None)
+
+
 def sized_database(work: Path, base: Path, n: int) -> Store:
     """A copy of the base database holding exactly n images (surplus pool deleted, or pool replicated)."""
     path = work / f"db{n}.sqlite"
@@ -133,39 +145,42 @@ def sized_database(work: Path, base: Path, n: int) -> Store:
         shutil.rmtree(p) if p.is_dir() and not p.is_symlink() else p.unlink()
     shutil.copyfile(base, path)
     os.symlink(base.with_name(base.name + ".images"), path.with_name(path.name + ".images"))
-    store = Store(path)
-    ids = [r["id"] for r in store.all("SELECT id FROM image ORDER BY id")]
-    pool = [r["id"] for r in store.all("SELECT id FROM image WHERE source_path LIKE '%pool_%' ORDER BY id")]
+    store = Store(path)  # opened (and migrated) first: the copy is edited below in the current schema
+    db = _raw(path)
+    ids = [r["id"] for r in db.query("SELECT id FROM image ORDER BY id")]
+    pool = [r["id"] for r in db.query("SELECT id FROM image WHERE source_path LIKE '%pool_%' ORDER BY id")]
     if n < len(ids):
         drop = ids[n:]
         assert not set(drop) - set(pool), "n is smaller than the true place"
         marks = ",".join("?" * len(drop))
-        with store.write() as db:
+        with db.conn:
             for table, col in (("feature", "image_id"), ("landmark", "image_id"), ("retrieval", "image_id"),
                                ("image_rtree", "id"), ("pose", "image_id"), ("image", "id")):
                 db.execute(f"DELETE FROM {table} WHERE {col} IN ({marks})", drop)
-        store.db.execute("VACUUM")
+        db.execute("VACUUM")
     elif n > len(ids):
-        replicate(store, pool, n - len(ids))
-    store.db.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+        replicate(db, store, pool, n - len(ids))
+    db.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+    db.close()
     return store
 
 
-def replicate(store: Store, pool: list[int], count: int, batch: int = 2000) -> None:
-    """``count`` copies of the pool images' rows under poses shifted by 5-30 km (one offset per pool copy)."""
-    rows = {i: (store.one("SELECT * FROM image WHERE id = ?", [i]),
-                store.one("SELECT pose.* FROM pose JOIN image ON image.pose_id = pose.id WHERE image.id = ?", [i]),
-                store.one("SELECT * FROM landmark WHERE image_id = ?", [i])) for i in pool}
-    frame = project_frame(store, store.one("SELECT project_id FROM drive")["project_id"])
+def replicate(db, store: Store, pool: list[int], count: int, batch: int = 2000) -> None:
+    """``count`` copies of the pool images' rows under poses shifted by 5-30 km (one offset per pool copy),
+    written through ``db``, a direct connection to ``store``'s file."""
+    rows = {i: (_one(db, "SELECT * FROM image WHERE id = ?", [i]),
+                _one(db, "SELECT pose.* FROM pose JOIN image ON image.pose_id = pose.id WHERE image.id = ?", [i]),
+                _one(db, "SELECT * FROM landmark WHERE image_id = ?", [i])) for i in pool}
+    frame = project_frame(store, _one(db, "SELECT project_id FROM drive")["project_id"])
     g = np.arange(count) // len(pool)
     offsets = np.column_stack([5000.0 + 2000.0 * (g % 12), -5000.0 - 2000.0 * (g // 12), np.zeros(count)])
     src = [pool[c % len(pool)] for c in range(count)]
     centres = np.array([np.array(json.loads(rows[s][1]["T_enu_from_cam"]))[:3, 3] for s in src]) + offsets
     geo = frame.geodetic_from_enu(centres)
-    next_image = store.one("SELECT max(id) AS m FROM image")["m"] + 1
-    next_pose = store.one("SELECT max(id) AS m FROM pose")["m"] + 1
+    next_image = _one(db, "SELECT max(id) AS m FROM image")["m"] + 1
+    next_pose = _one(db, "SELECT max(id) AS m FROM pose")["m"] + 1
     for start in range(0, count, batch):
-        with store.write() as db:
+        with db.conn:
             for c in range(start, min(count, start + batch)):
                 img, pose, lm = rows[src[c]]
                 new, pid = next_image + c, next_pose + c
@@ -229,14 +244,16 @@ def warm_up(store: Store, n: int, queries) -> dict:
 
 def size_stats(store: Store, n: int, runs: list[list[dict]], warm: dict) -> dict:
     """runs[q] = that query's timed runs at this size."""
-    true_ids = {r["id"] for r in store.all("SELECT id FROM image WHERE source_path LIKE '%true_%'")}
+    db = _raw(store.path)
+    true_ids = {r["id"] for r in db.query("SELECT id FROM image WHERE source_path LIKE '%true_%'")}
     times = [r["seconds"] for q in runs for r in q]
     cpu = [r["cpu_s"] for q in runs for r in q]
     ok = [r for q in runs for r in q if "refused" not in r]
     med = lambda key: float(np.median([r[key] for r in ok])) if ok else None  # noqa: E731
     size_b = store.path.stat().st_size
-    fb = store.one("SELECT total(length(keypoints) + length(descriptors)) AS b FROM feature")["b"]
-    lb = store.one("SELECT total(length(keypoint_index) + length(xyz_enu) + length(covariance)) AS b FROM landmark")["b"]
+    fb = _one(db, "SELECT total(length(keypoints) + length(descriptors)) AS b FROM feature")["b"]
+    lb = _one(db, "SELECT total(length(keypoint_index) + length(xyz_enu) + length(covariance)) AS b FROM landmark")["b"]
+    db.close()
     return {"images": n, "query_s_p50": float(np.median(times)), "query_s_p99": float(np.percentile(times, 99)),
             "query_s_mean": float(np.mean(times)), "query_cpu_s_p50": float(np.median(cpu)), "samples": len(times),
             **warm, "refusals": len(times) - len(ok), "position_error_m_median": med("position_error_m"),

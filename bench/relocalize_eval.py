@@ -44,7 +44,7 @@ import cv2
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
+sys.path[:0] = [str(ROOT), str(ROOT / "tests"), str(ROOT / "tests" / "relocalize")]
 SHARED = ROOT.parent / "shared" / "data"
 
 from mri3d.db.store import Store  # noqa: E402
@@ -181,8 +181,8 @@ def karlsruhe(work: Path) -> tuple[list[dict], str]:
         ingest(truth, load_manifest(full), features=False)
         ingest(store, load_manifest(held))
         for frame in out_frames:
-            row = truth.one("SELECT left_image_id FROM pair WHERE frame = ?", [frame])
-            cam = load_camera(truth, row["left_image_id"])
+            pair_id = next(r["id"] for r in truth.pair_ids() if r["frame"] == frame)
+            cam = load_camera(truth, truth.get_pair(pair_id)["left_image_id"])
             data = Path(cam.path).read_bytes()
             rows.append(attempt(store, data, cam.T_enu_from_cam, f"karlsruhe {frame}",
                                 camera={"K": cam.K.tolist(), "dist": cam.dist.tolist()}))

@@ -157,10 +157,15 @@ def _ingest(work: Path, m: dict, name: str, frames: list[str], features: bool) -
     return store
 
 
+def left_image_of_frame(store: Store, frame: str) -> int:
+    """The left image id of the stored pair recorded as ``frame``."""
+    return store.get_pair(next(r["id"] for r in store.pair_ids() if r["frame"] == frame))["left_image_id"]
+
+
 def _query_frames(store: Store, truth: Store, frames: list[str], kind: str, last_stored) -> list[dict]:
     rows = []
     for frame in frames:
-        cam = load_camera(truth, truth.one("SELECT left_image_id FROM pair WHERE frame = ?", [frame])["left_image_id"])
+        cam = load_camera(truth, left_image_of_frame(truth, frame))
         past = float(np.linalg.norm(cam.T_enu_from_cam[:3, 3] - last_stored)) if kind == "beyond" else 0.0
         rows.append(attempt(store, Path(cam.path).read_bytes(), cam.T_enu_from_cam, f"karlsruhe {kind} {frame}",
                             {"kind": kind, "frame": frame, "past_last_pair_m": round(past, 2)},
@@ -178,8 +183,7 @@ def karlsruhe(work: Path, n_stored: int) -> dict:
     with Store(work / "truth.sqlite") as truth:
         ingest(truth, load_manifest(_write(work / "full.json", m)), features=False)
         with _ingest(work, m, "head", stored, True) as store:
-            last = load_camera(store, store.one("SELECT left_image_id FROM pair WHERE frame = ?",
-                                                [stored[-1]])["left_image_id"]).T_enu_from_cam[:3, 3]
+            last = load_camera(store, left_image_of_frame(store, stored[-1])).T_enu_from_cam[:3, 3]
             rows = _query_frames(store, truth, later, "beyond", last)
         with _ingest(work, m, "inside", [f for f in stored if f not in left_out], True) as store:
             rows += _query_frames(store, truth, left_out, "inside", None)

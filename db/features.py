@@ -1,11 +1,12 @@
 """Stored local features of an image: keypoints (float32 little-endian, N x 2, full-resolution raw pixels)
-and SIFT descriptors (uint8, N x 128) as BLOBs; call writes inside ``Store.write()``."""
+and SIFT descriptors (uint8, N x 128) as BLOBs. Private to ``mri3d.db``: the rest of mri3d calls the
+methods of ``Store`` and of its ``Transaction`` (``with store.write() as tx``), which call these."""
 
 from __future__ import annotations
 
 import numpy as np
+from mri3d.db.common import DatabaseError
 from mri3d.db.landmarks import images_missing
-from mri3d.db.store import DatabaseError
 from sqlite_utils import Database
 
 _KP = np.dtype("<f4")

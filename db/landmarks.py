@@ -5,12 +5,14 @@ A landmark row holds, for the image's keypoints that were triangulated, their in
 image's ``feature`` row (uint32), the point in the project's ENU frame (float64, N x 3, metres) and
 its image-noise covariance (float32, N x 6: ee, en, eu, nn, nu, uu in m^2). A retrieval row holds
 one float32 vector (VLAD, see mri3d.relocalize.retrieval) and the vocabulary's name.
+
+Private to ``mri3d.db``: the rest of mri3d calls the methods of ``Store`` and of its ``Transaction``.
 """
 
 from __future__ import annotations
 
 import numpy as np
-from mri3d.db.store import DatabaseError
+from mri3d.db.common import DatabaseError
 from sqlite_utils import Database
 
 _UPPER = np.triu_indices(3)

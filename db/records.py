@@ -1,10 +1,11 @@
-"""Writes and reads of mri3d's records, as plain dicts; call writes inside ``Store.write()``."""
+"""Writes and reads of mri3d's records, as plain dicts. Private to ``mri3d.db``: the rest of mri3d calls the
+methods of ``Store`` and of its ``Transaction`` (``with store.write() as tx``), which call these."""
 
 from __future__ import annotations
 
 import json
 
-from mri3d.db.store import DatabaseError, dumps, now_iso
+from mri3d.db.common import DatabaseError, dumps, now_iso
 from sqlite_utils import Database
 
 SQLITE_MAX_INTEGER = 2**63 - 1  # a larger id cannot be bound as an SQLite INTEGER (OverflowError)
@@ -240,3 +241,43 @@ def ingest_runs(db: Database, drive_id: int) -> list[dict]:
 
 def counts(db: Database) -> dict[str, int]:
     return {t: db[t].count for t in ("project", "drive", "trajectory_sample", "image", "pair", "blob")}
+
+
+def camera_rig_id(db: Database, camera_id: int) -> int | None:
+    rows = list(db["camera"].rows_where("id = ?", [camera_id], select="rig_id"))
+    return rows[0]["rig_id"] if rows else None
+
+
+def drive_names(db: Database) -> list[str]:
+    """Names of the stored drives, in id order."""
+    return [r["name"] for r in db["drive"].rows_where(order_by="id")]
+
+
+def drive_project_id(db: Database, drive_id: int) -> int | None:
+    rows = list(db.query("SELECT project_id FROM drive WHERE id = ?", [drive_id]))
+    return rows[0]["project_id"] if rows else None
+
+
+def pair_count(db: Database, drive_id: int) -> int:
+    return db["pair"].count_where("drive_id = ?", [drive_id])
+
+
+def sample_times(db: Database, drive_id: int) -> list[float]:
+    """Times of the drive's trajectory samples, ascending."""
+    return [r["t_s"] for r in db.query("SELECT t_s FROM trajectory_sample WHERE drive_id = ? ORDER BY t_s",
+                                       [drive_id])]
+
+
+def stored_at(db: Database, kind: str, drive_id: int, t_s: float) -> int | None:
+    """Id of a pair (``kind`` 'pair') or image ('image') of the drive stored at exactly ``t_s``, else None."""
+    if kind not in ("pair", "image"):
+        raise ValueError(kind)
+    rows = list(db.query(f"SELECT id FROM {kind} WHERE drive_id = ? AND t_s = ? LIMIT 1", [drive_id, t_s]))
+    return rows[0]["id"] if rows else None
+
+
+def pair_of_image(db: Database, image_id: int) -> dict | None:
+    """(id, left_image_id, right_image_id) of the pair the image belongs to, or None."""
+    rows = list(db.query("SELECT id, left_image_id, right_image_id FROM pair WHERE left_image_id = ? "
+                         "OR right_image_id = ?", [image_id, image_id]))
+    return rows[0] if rows else None

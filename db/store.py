@@ -1,8 +1,10 @@
 """The embedded store: one SQLite file (WAL) and a content-addressed image folder beside it.
 
-``Store`` is the narrow interface the domain layer talks to; a PostgreSQL
-backend would implement the same methods. It deals in plain dicts, numbers
-and bytes, never in domain objects.
+``Store`` (reads) and the ``Transaction`` it hands out from ``write()`` (writes)
+are the narrow interface the domain layer talks to; a PostgreSQL backend would
+implement the same methods. They deal in plain dicts, numbers, numpy arrays and
+bytes, never in domain objects, SQL text or driver objects; the SQL lives in
+records.py, features.py and landmarks.py, called only from here.
 
 Crash safety: image files are written first (temporary name, fsync, atomic
 rename to ``<sha256><suffix>``), then the rows that name them, all rows of a
@@ -13,35 +15,25 @@ file behind, never a row without its file or half a pair.
 from __future__ import annotations
 
 import contextlib
+import functools
 import hashlib
-import json
 import os
 import sqlite3
 import tempfile
 import time
-from datetime import datetime, timezone
 from pathlib import Path
 from typing import Iterator
 
+import numpy as np
+from mri3d.db import features, landmarks, records
+from mri3d.db.common import DatabaseError, dumps, now_iso
+from mri3d.db.records import ConflictError
 from mri3d.db.schema import migrations
 from sqlite_utils import Database
 
+__all__ = ["SUFFIXES", "ConflictError", "DatabaseError", "Store", "Transaction", "dumps", "now_iso"]
+
 SUFFIXES = {"image/png": ".png", "image/jpeg": ".jpg", "image/tiff": ".tif"}  # stored file suffix by media type
-
-
-class DatabaseError(Exception):
-    """A storage failure; ``mri3d`` translates it into its own StorageError."""
-
-
-def now_iso() -> str:
-    return datetime.now(timezone.utc).isoformat(timespec="milliseconds")
-
-
-def dumps(value) -> str:
-    """JSON for a matrix or list: numpy arrays become nested lists of floats."""
-    if hasattr(value, "tolist"):
-        value = value.tolist()
-    return json.dumps(value, separators=(",", ":"))
 
 
 def _set_wal(conn: sqlite3.Connection, timeout_s: float) -> None:
@@ -58,8 +50,243 @@ def _set_wal(conn: sqlite3.Connection, timeout_s: float) -> None:
             time.sleep(0.01)
 
 
-class Store:
-    """A mri3d database at ``path`` with its image folder ``<path>.images/``."""
+def _translating(cls):
+    """Wrap the public methods of ``cls`` so a driver error (sqlite3.DatabaseError and its subclasses) leaves
+    the interface as :class:`DatabaseError` with the same message: no driver object crosses the seam."""
+    for name, fn in list(vars(cls).items()):
+        if name.startswith("_") or not callable(fn):
+            continue
+
+        def wrapped(*args, __fn=fn, **kwargs):
+            try:
+                return __fn(*args, **kwargs)
+            except sqlite3.DatabaseError as exc:
+                raise DatabaseError(str(exc)) from exc
+
+        functools.update_wrapper(wrapped, fn)
+        setattr(cls, name, wrapped)
+    return cls
+
+
+Box = tuple[float, float, float, float]  # (min_lat_deg, min_lon_deg, max_lat_deg, max_lon_deg)
+
+
+@_translating
+class _Reads:
+    """The read half of the interface, shared by :class:`Store` and :class:`Transaction` (whose reads see
+    the transaction's own writes). Every method returns plain dicts, lists, numbers or numpy arrays.
+
+    Units and frames follow the column names: ``*_deg`` degrees (WGS 84), ``*_m`` metres, ``*_rad``
+    radians, ``t_s`` seconds on the drive's ``time_scale``; ``T_enu_from_cam`` a 4x4 list of lists (metres,
+    project ENU frame), ``pose_covariance`` 6x6 (m^2, rad^2; position then attitude), ``K`` 3x3 pixels.
+    """
+
+    _db: Database
+
+    # ---- catalogue -------------------------------------------------------------
+
+    def counts(self) -> dict[str, int]:
+        """Number of rows by table: project, drive, trajectory_sample, image, pair, blob."""
+        return records.counts(self._db)
+
+    def get_project(self, project_id: int) -> dict | None:
+        """Project row (id, name, origin_lat_deg, origin_lon_deg, origin_h_m (ellipsoidal, m), default_crs,
+        created_at), or None."""
+        return records.get_project(self._db, project_id)
+
+    def find_drive(self, name_or_id: str) -> dict | None:
+        """The drive row with this name, else (for a decimal string) with this id, or None."""
+        return records.find_drive(self._db, name_or_id)
+
+    def camera_rig_id(self, camera_id: int) -> int | None:
+        """The id of the rig a stored camera belongs to, or None."""
+        return records.camera_rig_id(self._db, camera_id)
+
+    def drive_names(self) -> list[str]:
+        """Names of all stored drives, in id order."""
+        return records.drive_names(self._db)
+
+    def drive_project_id(self, drive_id: int) -> int | None:
+        """The project id of a drive, or None when there is no such drive."""
+        return records.drive_project_id(self._db, drive_id)
+
+    def pair_count(self, drive_id: int) -> int:
+        """Number of stereo pairs stored for the drive."""
+        return records.pair_count(self._db, drive_id)
+
+    def sample_times(self, drive_id: int) -> np.ndarray:
+        """Times (s, float64, shape (N,)) of the drive's trajectory samples, ascending."""
+        return np.array(records.sample_times(self._db, drive_id), dtype=np.float64)
+
+    def ingest_runs(self, drive_id: int) -> list[dict]:
+        """The drive's ingest runs in id order (started_at, finished_at, stored, skipped; ``report`` decoded)."""
+        return records.ingest_runs(self._db, drive_id)
+
+    def stored_at(self, kind: str, drive_id: int, t_s: float) -> int | None:
+        """Id of the drive's pair (``kind`` "pair") or image ("image") at exactly ``t_s`` (s), or None."""
+        return records.stored_at(self._db, kind, drive_id, t_s)
+
+    # ---- images, pairs, poses ----------------------------------------------------
+
+    def get_image(self, image_id: int) -> dict | None:
+        """Image row with its current pose, camera, blob and drive columns (matrices decoded to lists), or None."""
+        return records.get_image(self._db, image_id)
+
+    def get_pair(self, pair_id: int) -> dict | None:
+        """Pair row (id, drive_id, left_image_id, right_image_id, t_s, frame) with drive_name, project_id,
+        time_scale and time_origin_s, or None."""
+        return records.get_pair(self._db, pair_id)
+
+    def pair_of_image(self, image_id: int) -> dict | None:
+        """{id, left_image_id, right_image_id} of the pair the image belongs to, or None."""
+        return records.pair_of_image(self._db, image_id)
+
+    def pair_ids(self, drive_id: int | None = None, bbox: Box | None = None) -> list[dict]:
+        """Pairs (id, t_s, drive_id, frame, lat_deg/lon_deg of the left image) in id order, filtered by drive
+        and by a (min_lat, min_lon, max_lat, max_lon) box in degrees (R*Tree: 32-bit float bounds)."""
+        return records.pair_ids(self._db, drive_id, bbox)
+
+    def image_ids(self, drive_id: int | None = None, bbox: Box | None = None) -> list[dict]:
+        """Images (id, drive_id, t_s, lat_deg, lon_deg, camera name, pair_id or None) in id order, filtered
+        like :meth:`pair_ids`."""
+        return records.image_ids(self._db, drive_id, bbox)
+
+    def pose_history(self, image_id: int) -> list[dict]:
+        """Every pose the image has had, oldest first: id, source, created_at, note, current (0/1)."""
+        return records.pose_history(self._db, image_id)
+
+    def resection_poses(self, drive_id: int) -> list[dict]:
+        """Resection poses of the drive's images: image_id, pose_id, note, created_at, current (0/1)."""
+        return records.resection_poses(self._db, drive_id)
+
+    def terrain_maps(self, map_id: int | None = None) -> list[dict]:
+        """Terrain maps built (newest first), or the one with ``map_id``; ``report`` decoded."""
+        return records.terrain_maps(self._db, map_id)
+
+    # ---- features, landmarks, retrieval ------------------------------------------
+
+    def get_features(self, image_id: int) -> tuple[np.ndarray, np.ndarray] | None:
+        """(keypoints (N, 2) float32 full-resolution raw pixels (u, v), descriptors (N, 128) uint8), or None."""
+        return features.get_features(self._db, image_id)
+
+    def images_with_features_among(self, image_ids) -> list[int]:
+        """Those of ``image_ids`` that have stored features."""
+        return features.images_with_features_among(self._db, image_ids)
+
+    def images_missing(self, table: str) -> list[int]:
+        """Ids of stored images without a "feature", "landmark" or "retrieval" row, ascending."""
+        return landmarks.images_missing(self._db, table)
+
+    def get_landmarks(self, image_id: int) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """(keypoint indices (N,) int64, points (N, 3) float64 ENU m, covariances (N, 3, 3) float64 m^2), or
+        None."""
+        return landmarks.get_landmarks(self._db, image_id)
+
+    def retrieval_vectors(self, vocabulary: str, image_ids=None) -> tuple[np.ndarray, np.ndarray]:
+        """(image ids (M,) int64, vectors (M, D) float32) stored with ``vocabulary``, ascending ids, optionally
+        only among ``image_ids``; (0,) and (0, 0) when there are none."""
+        return landmarks.vectors(self._db, vocabulary, image_ids)
+
+    def retrieval_generation(self) -> tuple:
+        """A value that changes whenever retrieval vectors are added or removed (for caches)."""
+        return landmarks.generation(self._db)
+
+
+@_translating
+class Transaction(_Reads):
+    """One open write transaction (from :meth:`Store.write`): the write half of the interface, plus every
+    read (which sees the writes made so far). Usable only inside its ``with`` block."""
+
+    def __init__(self, db: Database):
+        self.__db = db
+        self._open = True
+
+    @property
+    def _db(self) -> Database:  # type: ignore[override]
+        if not self._open:
+            raise DatabaseError("the transaction is over: write inside 'with store.write() as tx:'")
+        return self.__db
+
+    def ensure_project(self, name: str, origin_lat_deg: float, origin_lon_deg: float, origin_h_m: float,
+                       default_crs: str | None = None) -> dict:
+        """The project row called ``name``, created with this origin (degrees, ellipsoidal metres) if new."""
+        return records.ensure_project(self._db, name, origin_lat_deg, origin_lon_deg, origin_h_m, default_crs)
+
+    def ensure_rig(self, project_id: int, name: str, cameras: list[dict], left: str | None,
+                   right: str | None) -> dict[str, int]:
+        """Store a rig with its cameras (dicts: name, size_px, K, dist, rectified, T_imu_from_cam (4x4, m),
+        sigma_lever_arm_m, sigma_boresight_rad), or check a stored one is identical (ConflictError if not);
+        camera ids by name."""
+        return records.ensure_rig(self._db, project_id, name, cameras, left, right)
+
+    def ensure_drive(self, project_id: int, rig_id: int, name: str, **meta) -> tuple[int, bool]:
+        """(drive id, created now); ConflictError if the name is stored on another rig. ``meta``: the drive's
+        other columns (source_kind, source_path, time_scale, time_origin_s, height_datum, attitude_source)."""
+        return records.ensure_drive(self._db, project_id, rig_id, name, **meta)
+
+    def insert_samples(self, drive_id: int, rows: list[dict]) -> None:
+        """Trajectory samples (t_s, lat_deg, lon_deg, h_m, roll/pitch/yaw_rad, sigmas, ...); duplicates of a
+        stored t_s are ignored."""
+        records.insert_samples(self._db, drive_id, rows)
+
+    def insert_pair(self, drive_id: int, t_s: float, frame: str, left: dict, right: dict) -> tuple[int, bool]:
+        """Store a pair with both images (dicts: camera_id, t_s, source_time, source_path, lat_deg, lon_deg,
+        h_m, blob {sha256, size_bytes, media_type, ...}, pose {source, T_enu_from_cam, covariance, note});
+        (pair id, created now) -- an existing pair at ``t_s`` is returned untouched."""
+        return records.insert_pair(self._db, drive_id, t_s, frame, left, right)
+
+    def insert_single_image(self, drive_id: int, image: dict) -> tuple[int, bool]:
+        """Store one posed image outside a pair (same dict as :meth:`insert_pair`); (image id, created now)."""
+        return records.insert_single_image(self._db, drive_id, image)
+
+    def set_current_pose(self, image_id: int, source: str, T_enu_from_cam, covariance, note: str | None,
+                         lat_deg: float, lon_deg: float, h_m: float) -> int:
+        """Add a pose (4x4 ENU m, 6x6 covariance) to the image's history and make it current; the new pose id."""
+        return records.set_current_pose(self._db, image_id, source, T_enu_from_cam, covariance, note,
+                                        lat_deg, lon_deg, h_m)
+
+    def insert_terrain_map(self, drive_id: int, path: str, fmt: str, crs: str | None, points: int,
+                           pairs_used: int, report: dict) -> int:
+        """Record a built terrain map file; its id."""
+        return records.insert_terrain_map(self._db, drive_id, path, fmt, crs, points, pairs_used, report)
+
+    def insert_ingest_run(self, drive_id: int, started_at: str, stored: int, skipped: int, report: dict) -> int:
+        """Record one ingest run (started_at ISO 8601 UTC; finished now); its id."""
+        return records.insert_ingest_run(self._db, drive_id, started_at, stored, skipped, report)
+
+    def put_features(self, image_id: int, kp: np.ndarray, desc: np.ndarray, max_side_px: int = 0) -> None:
+        """Store (replace) an image's features: keypoints (N, 2) full-resolution pixels, descriptors (N, 128)."""
+        features.put_features(self._db, image_id, kp, desc, max_side_px)
+
+    def put_landmarks(self, image_id: int, keypoint_index, xyz_enu, covariance) -> None:
+        """Store (replace) an image's landmarks: indices (N,), points (N, 3) ENU m, covariances (N, 3, 3) m^2."""
+        landmarks.put_landmarks(self._db, image_id, keypoint_index, xyz_enu, covariance)
+
+    def put_vector(self, image_id: int, vocabulary: str, vector) -> None:
+        """Store (replace) an image's retrieval vector (D,) under ``vocabulary``."""
+        landmarks.put_vector(self._db, image_id, vocabulary, vector)
+
+
+class Store(_Reads):
+    """A mri3d database at ``path`` with its image folder ``<path>.images/``: the repository the rest of
+    mri3d talks to. Another backend (PostgreSQL/PostGIS) implements the same methods; no SQL text and no
+    driver object crosses this interface, only plain dicts, lists, numbers, numpy arrays and bytes.
+
+    Interface groups:
+
+    - lifecycle: ``Store(path, busy_timeout_s, create)``, ``close()``, context manager, ``path``;
+    - catalogue reads: ``counts``, ``get_project``, ``camera_rig_id``, ``find_drive``, ``drive_names``,
+      ``drive_project_id``, ``pair_count``, ``sample_times``, ``ingest_runs``, ``stored_at``;
+    - image/pair/pose reads: ``get_image``, ``get_pair``, ``pair_of_image``, ``pair_ids``, ``image_ids``
+      (spatial box filter), ``pose_history``, ``resection_poses``, ``terrain_maps``;
+    - feature/landmark/retrieval reads: ``get_features``, ``images_with_features_among``,
+      ``images_missing``, ``get_landmarks``, ``retrieval_vectors``, ``retrieval_generation``;
+    - writes: only through ``with store.write() as tx:`` -- a :class:`Transaction` with ``ensure_project``,
+      ``ensure_rig``, ``ensure_drive``, ``insert_samples``, ``insert_pair``, ``insert_single_image``,
+      ``set_current_pose``, ``insert_terrain_map``, ``insert_ingest_run``, ``put_features``,
+      ``put_landmarks``, ``put_vector`` and all the reads; all of it commits or none of it;
+    - image files: ``images_dir``, ``blob_path(sha256, suffix)``, ``put_file(data, suffix)``.
+    """
 
     def __init__(self, path: str | os.PathLike, busy_timeout_s: float = 60.0, create: bool = True):
         self.path = Path(path).resolve()  # absolute: file paths handed out must not depend on a later cwd
@@ -73,19 +300,19 @@ class Store:
             _set_wal(conn, busy_timeout_s)
             conn.execute("PRAGMA foreign_keys=ON")
             conn.execute("PRAGMA synchronous=NORMAL")
-            self.db = Database(conn)
+            self._db = Database(conn)
             self._migrate()
         except sqlite3.DatabaseError as exc:
             raise DatabaseError(f"cannot open database {self.path}: {exc}") from exc
 
     def _migrate(self) -> None:
         """Apply pending migrations under the write lock, so two first openers do not race."""
-        if migrations.pending(self.db):
+        if migrations.pending(self._db):
             with self.write():
-                migrations.apply(self.db)
+                migrations.apply(self._db)
 
     def close(self) -> None:
-        self.db.close()
+        self._db.close()
 
     def __enter__(self) -> "Store":
         return self
@@ -94,17 +321,23 @@ class Store:
         self.close()
 
     @contextlib.contextmanager
-    def write(self) -> Iterator[Database]:
-        """One write transaction that takes the lock up front (``BEGIN IMMEDIATE``)."""
+    def write(self) -> Iterator[Transaction]:
+        """One write transaction that takes the lock up front (``BEGIN IMMEDIATE``): yields a
+        :class:`Transaction`; commits when the block ends, rolls everything back if it raises."""
         try:
-            self.db.execute("BEGIN IMMEDIATE")
+            self._db.execute("BEGIN IMMEDIATE")
         except sqlite3.OperationalError as exc:
             raise DatabaseError(f"cannot start a write on {self.path}: {exc}") from exc
+        tx = Transaction(self._db)
         try:
-            yield self.db
-            self.db.execute("COMMIT")
-        except BaseException:
-            self.db.rollback()
+            yield tx
+            tx._open = False
+            self._db.execute("COMMIT")
+        except BaseException as exc:
+            tx._open = False
+            self._db.rollback()
+            if isinstance(exc, sqlite3.DatabaseError):
+                raise DatabaseError(str(exc)) from exc
             raise
 
     # ---- content-addressed files -------------------------------------------------
@@ -136,12 +369,3 @@ class Store:
         finally:
             os.close(dir_fd)
         return digest
-
-    # ---- generic helpers ---------------------------------------------------------
-
-    def one(self, sql: str, params=()) -> dict | None:
-        rows = list(self.db.query(sql, params))
-        return rows[0] if rows else None
-
-    def all(self, sql: str, params=()) -> list[dict]:
-        return list(self.db.query(sql, params))

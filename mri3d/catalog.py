@@ -13,7 +13,6 @@ from pathlib import Path
 import numpy as np
 from pyproj import Geod
 
-from mri3d.db import records
 from mri3d.db.store import SUFFIXES, Store
 from mri3d.errors import InputError, NotFoundError, StorageError
 from mri3d.frames.geodesy import LocalFrame, check_geodetic, crs_from_geodetic, near_box, transformation_description
@@ -40,17 +39,17 @@ def time_json(t_s: float, scale: str, origin_s: int, source: str | None) -> dict
 
 
 def project_frame(store: Store, project_id: int) -> LocalFrame:
-    p = records.get_project(store.db, project_id)
+    p = store.get_project(project_id)
     return LocalFrame(p["origin_lat_deg"], p["origin_lon_deg"], p["origin_h_m"])
 
 
 def counts(store: Store) -> dict[str, int]:
     """How many projects, drives, samples, images, pairs and files the database holds."""
-    return records.counts(store.db)
+    return store.counts()
 
 
 def project_json(store: Store, project_id: int) -> dict:
-    p = records.get_project(store.db, project_id)
+    p = store.get_project(project_id)
     return {"id": p["id"], "name": p["name"],
             "origin": {"lat_deg": p["origin_lat_deg"], "lon_deg": p["origin_lon_deg"], "h_m": p["origin_h_m"]},
             "enu": "east, north, up tangent plane at the origin (ellipsoidal height, WGS 84)"}
@@ -66,7 +65,7 @@ def attitude_deg(R_enu_from_cam: np.ndarray) -> dict:
 
 def image_json(store: Store, image_id: int, frame: LocalFrame | None = None, crs: str | None = None) -> dict:
     """One image with its camera and its current pose in ENU, ECEF and geodetic, with covariance."""
-    row = records.get_image(store.db, check_id(image_id, "image_id"))
+    row = store.get_image(check_id(image_id, "image_id"))
     if row is None:
         raise NotFoundError(f"no image with id {image_id}", "image_id")
     frame = frame or project_frame(store, row["project_id"])
@@ -92,7 +91,7 @@ def image_json(store: Store, image_id: int, frame: LocalFrame | None = None, crs
         "T_ecef_from_cam": T_ecef_from_cam.tolist(),
         "attitude_deg": attitude_deg(T_enu_from_cam[:3, :3]),
         "pose_source": row["pose_source"],
-        "pose_history": [dict(p, current=bool(p["current"])) for p in records.pose_history(store.db, row["id"])],
+        "pose_history": [dict(p, current=bool(p["current"])) for p in store.pose_history(row["id"])],
         "covariance": {"frame": "enu", "order": COVARIANCE_ORDER, "matrix": cov.tolist()},
         "sigma": {"enu_m": sigma[:3].tolist(), "attitude_deg": np.degrees(sigma[3:]).tolist()},
         "file": {"sha256": row["blob_sha256"], "media_type": row["media_type"], "size_bytes": row["size_bytes"]},
@@ -101,7 +100,7 @@ def image_json(store: Store, image_id: int, frame: LocalFrame | None = None, crs
 
 def pair_json(store: Store, pair_id: int, crs: str | None = None) -> dict:
     """A stereo pair: both images as :func:`image_json` gives them, and the stereo extrinsics."""
-    row = records.get_pair(store.db, check_id(pair_id, "pair_id"))
+    row = store.get_pair(check_id(pair_id, "pair_id"))
     if row is None:
         raise NotFoundError(f"no pair with id {pair_id}", "pair_id")
     frame = project_frame(store, row["project_id"])
@@ -116,7 +115,7 @@ def pair_json(store: Store, pair_id: int, crs: str | None = None) -> dict:
 
 def image_file(store: Store, image_id: int) -> tuple[Path, str, str]:
     """(path, media type, sha256) of a stored image's file; StorageError if the file has gone."""
-    row = records.get_image(store.db, check_id(image_id, "image_id"))
+    row = store.get_image(check_id(image_id, "image_id"))
     if row is None:
         raise NotFoundError(f"no image with id {image_id}", "image_id")
     path = store.blob_path(row["blob_sha256"], SUFFIXES[row["media_type"]])
@@ -156,10 +155,10 @@ class PairQuery:
 
 
 def _spatial_rows(store: Store, q: PairQuery, lookup) -> list[dict]:
-    """Rows of ``lookup(db, drive_id, box)`` filtered exactly by the query's box and circle."""
+    """Rows of ``lookup(drive_id, box)`` filtered exactly by the query's box and circle."""
     drive_id = None
     if q.drive is not None:
-        drive = records.find_drive(store.db, q.drive)
+        drive = store.find_drive(q.drive)
         if drive is None:
             raise NotFoundError(f"no drive {q.drive!r}", "drive")
         drive_id = drive["id"]
@@ -168,7 +167,7 @@ def _spatial_rows(store: Store, q: PairQuery, lookup) -> list[dict]:
         box = (q.bbox[1], q.bbox[0], q.bbox[3], q.bbox[2])
     if q.near is not None:
         box = near_box(q.near[0], q.near[1], q.radius_m)
-    rows = lookup(store.db, drive_id, box)  # the R*Tree holds 32-bit floats: filter exactly below
+    rows = lookup(drive_id, box)  # the R*Tree holds 32-bit floats: filter exactly below
     if q.bbox is not None:
         rows = [r for r in rows if q.bbox[1] <= r["lat_deg"] <= q.bbox[3] and q.bbox[0] <= r["lon_deg"] <= q.bbox[2]]
     if q.near is not None and rows:
@@ -192,11 +191,11 @@ def list_pairs(store: Store, q: PairQuery) -> dict:
 
     In id order, or nearest first when ``near`` is given.
     """
-    rows = _spatial_rows(store, q, records.pair_ids)
+    rows = _spatial_rows(store, q, store.pair_ids)
     return _page(rows, q, ("id", "drive_id", "frame", "t_s", "lat_deg", "lon_deg", "distance_m"))
 
 
 def list_images(store: Store, q: PairQuery) -> dict:
     """Images (of pairs or not) matching the query, paginated, like :func:`list_pairs`."""
-    rows = _spatial_rows(store, q, records.image_ids)
+    rows = _spatial_rows(store, q, store.image_ids)
     return _page(rows, q, ("id", "drive_id", "camera", "pair_id", "t_s", "lat_deg", "lon_deg", "distance_m"))

@@ -9,7 +9,6 @@ trusted is skipped with its reason and the rest goes on.
 from __future__ import annotations
 
 import hashlib
-import sqlite3
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -18,8 +17,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from mri3d.db import records
-from mri3d.db.store import SUFFIXES, DatabaseError, Store, now_iso
+from mri3d.db.store import SUFFIXES, ConflictError, DatabaseError, Store, now_iso
 from mri3d.errors import InputError, PoseRejected, StorageError
 from mri3d.frames.geodesy import LocalFrame
 from mri3d.pose.camera import Rig
@@ -136,7 +134,7 @@ class Ingestor:
                  features: bool = True):
         self.store, self.source, self.gates, self.features = store, source, gates or Gates(), features
         self.frame, self.trajectory, self.drive_id, self.camera_ids = self._prepare(project)
-        self.project_id = self.store.one("SELECT project_id FROM drive WHERE id = ?", [self.drive_id])["project_id"]
+        self.project_id = self.store.drive_project_id(self.drive_id)
 
     def _prepare(self, project_name: str):
         src = self.source
@@ -147,20 +145,20 @@ class Ingestor:
             else:
                 raise InputError("a photo set without a trajectory must state the project origin", "project.origin")
         try:
-            with self.store.write() as db:
-                project = records.ensure_project(db, project_name, *map(float, origin))
+            with self.store.write() as tx:
+                project = tx.ensure_project(project_name, *map(float, origin))
                 frame = LocalFrame(project["origin_lat_deg"], project["origin_lon_deg"], project["origin_h_m"])
-                camera_ids = records.ensure_rig(db, project["id"], src.rig.name, _camera_records(src.rig),
-                                                src.rig.left, src.rig.right)
-                rig_id = db["camera"].get(next(iter(camera_ids.values())))["rig_id"]
-                drive_id, created = records.ensure_drive(
-                    db, project["id"], rig_id, src.name, source_kind=src.kind, source_path=src.source_path,
+                camera_ids = tx.ensure_rig(project["id"], src.rig.name, _camera_records(src.rig),
+                                           src.rig.left, src.rig.right)
+                rig_id = tx.camera_rig_id(next(iter(camera_ids.values())))
+                drive_id, created = tx.ensure_drive(
+                    project["id"], rig_id, src.name, source_kind=src.kind, source_path=src.source_path,
                     time_scale=src.time_scale, time_origin_s=src.time_origin_s, height_datum=src.height_datum, attitude_source=src.attitude_source)
                 if created and src.samples is not None:
-                    records.insert_samples(db, drive_id, _sample_rows(src.samples))
-        except records.ConflictError as exc:
+                    tx.insert_samples(drive_id, _sample_rows(src.samples))
+        except ConflictError as exc:
             raise InputError(str(exc), "rig" if "rig" in str(exc) else "name") from exc
-        except (DatabaseError, sqlite3.DatabaseError) as exc:
+        except DatabaseError as exc:
             raise StorageError(str(exc)) from exc
         trajectory = Trajectory(src.samples, frame, self.gates) if src.samples is not None else None
         return frame, trajectory, drive_id, camera_ids
@@ -174,9 +172,7 @@ class Ingestor:
 
     def _already_stored(self, exposure: Exposure) -> bool:
         table = "pair" if set(exposure.images) == {self.source.rig.left, self.source.rig.right} else "image"
-        row = self.store.one(f"SELECT id FROM {table} WHERE drive_id = ? AND t_s = ? LIMIT 1",
-                             [self.drive_id, exposure.t_s])
-        return row is not None
+        return self.store.stored_at(table, self.drive_id, exposure.t_s) is not None
 
     def _poses(self, exposure: Exposure) -> dict[str, CameraPose]:
         if exposure.poses is not None:
@@ -201,20 +197,20 @@ class Ingestor:
             self.store.put_file(data, SUFFIXES[blob["media_type"]])
             records_by_camera[name] = self._image_record(name, exposure.images[name], exposure, poses[name], blob)
         rig = self.source.rig
-        with self.store.write() as db:
+        with self.store.write() as tx:
             if rig.left in records_by_camera and rig.right in records_by_camera and len(records_by_camera) == 2:
-                pair_id, created = records.insert_pair(db, self.drive_id, exposure.t_s, exposure.frame,
-                                                       records_by_camera[rig.left], records_by_camera[rig.right])
+                pair_id, created = tx.insert_pair(self.drive_id, exposure.t_s, exposure.frame,
+                                                  records_by_camera[rig.left], records_by_camera[rig.right])
                 if created and prepared is not None:
-                    pair = db["pair"].get(pair_id)
-                    indexing.write_pair(db, pair["left_image_id"], pair["right_image_id"],
+                    pair = tx.get_pair(pair_id)
+                    indexing.write_pair(tx, pair["left_image_id"], pair["right_image_id"],
                                         prepared[rig.left], prepared[rig.right], prepared["stereo"])
                 return created
             created_any = False
             for name, rec in records_by_camera.items():
-                image_id, created = records.insert_single_image(db, self.drive_id, rec)
+                image_id, created = tx.insert_single_image(self.drive_id, rec)
                 if created and prepared is not None:
-                    indexing.write_single(db, image_id, prepared[name], self.project_id)
+                    indexing.write_single(tx, image_id, prepared[name], self.project_id)
                 created_any |= created
             return created_any
 
@@ -244,11 +240,10 @@ class Ingestor:
             except SkipPair as skip:
                 report.skipped.append({"frame": exposure.frame, "t_s": exposure.t_s, "reason_code": skip.code,
                                        "reason": skip.reason})
-            except (DatabaseError, sqlite3.DatabaseError, OSError) as exc:
+            except (DatabaseError, OSError) as exc:
                 raise StorageError(f"storing frame {exposure.frame} failed: {exc}") from exc
-        with self.store.write() as db:
-            records.insert_ingest_run(db, self.drive_id, started, report.stored, len(report.skipped),
-                                      report.summary())
+        with self.store.write() as tx:
+            tx.insert_ingest_run(self.drive_id, started, report.stored, len(report.skipped), report.summary())
         return report
 
 

@@ -19,7 +19,6 @@ from pathlib import Path
 import numpy as np
 
 from mri3d.catalog import check_id, project_frame
-from mri3d.db import records
 from mri3d.db.store import Store
 from mri3d.errors import GeometryError, InputError, NotFoundError
 from mri3d.frames.geodesy import geodetic_from_crs
@@ -71,11 +70,11 @@ def _project_id(store: Store, spec: dict) -> int:
     if "observations" in spec and spec["observations"]:
         image_id = spec["observations"][0].get("image_id")
     else:
-        pair = records.get_pair(store.db, check_id(int(spec.get("pair_id", 0)), "pair_id"))
+        pair = store.get_pair(check_id(int(spec.get("pair_id", 0)), "pair_id"))
         if pair is None:
             raise NotFoundError(f"no pair with id {spec.get('pair_id')}", "pair_id")
         return pair["project_id"]
-    row = records.get_image(store.db, check_id(int(image_id or 0), "image_id"))
+    row = store.get_image(check_id(int(image_id or 0), "image_id"))
     if row is None:
         raise NotFoundError(f"no image with id {image_id}", "image_id")
     return row["project_id"]

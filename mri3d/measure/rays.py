@@ -23,7 +23,6 @@ import numpy as np
 from mri3d.adjustment.errors import DegenerateGeometry, InvalidInput
 from mri3d.adjustment.intersection import Intersection, intersect
 from mri3d.catalog import check_id, project_frame
-from mri3d.db import records
 from mri3d.db.store import SUFFIXES, Store
 from mri3d.errors import GeometryError, InputError, NotFoundError, StorageError
 from mri3d.frames.geodesy import LocalFrame, crs_from_geodetic, transformation_description
@@ -53,10 +52,10 @@ class StoredCamera:
 
 
 def load_camera(store: Store, image_id: int) -> StoredCamera:
-    row = records.get_image(store.db, check_id(image_id, "image_id"))
+    row = store.get_image(check_id(image_id, "image_id"))
     if row is None:
         raise NotFoundError(f"no image with id {image_id}", "image_id")
-    pair = store.one("SELECT id FROM pair WHERE left_image_id = ? OR right_image_id = ?", [image_id, image_id])
+    pair = store.pair_of_image(image_id)
     return StoredCamera(
         image_id=row["id"], pair_id=pair["id"] if pair else None, K=np.array(row["K"]), dist=np.array(row["dist"]),
         size_px=(row["width_px"], row["height_px"]), rectified=bool(row["rectified"]),
@@ -153,7 +152,7 @@ def _check_sigma(sigma_px) -> float | None:
 
 def measure_in_pair(store: Store, pair_id: int, left_px, right_px=None, sigma_px=None) -> PointMeasurement:
     """Intersect a pair's left pixel with its conjugate (matched along the epipolar line, or given)."""
-    row = records.get_pair(store.db, check_id(pair_id, "pair_id"))
+    row = store.get_pair(check_id(pair_id, "pair_id"))
     if row is None:
         raise NotFoundError(f"no pair with id {pair_id}", "pair_id")
     left, right = load_camera(store, row["left_image_id"]), load_camera(store, row["right_image_id"])

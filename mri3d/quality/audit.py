@@ -34,7 +34,6 @@ import numpy as np
 from mri3d import catalog
 from mri3d.adjustment.errors import DegenerateGeometry
 from mri3d.adjustment.intersection import intersect, project
-from mri3d.db import records
 from mri3d.db.store import Store
 from mri3d.errors import InputError, NotFoundError
 from mri3d.measure.rays import MIN_INTERSECTION_ANGLE_DEG, joint_pose_covariance, load_camera
@@ -131,7 +130,7 @@ def _y_histogram(y: np.ndarray) -> dict:
 
 def _pair_audit(store: Store, pair_id: int, ranges: list[float], sigma_px: float, with_histogram: bool) -> dict:
     pj = catalog.pair_json(store, pair_id)  # NotFoundError for an unknown id
-    row = records.get_pair(store.db, pj["id"])
+    row = store.get_pair(pj["id"])
     left, right = load_camera(store, row["left_image_id"]), load_camera(store, row["right_image_id"])
     tp = pair_tie_points(store, pj["id"])
     stats = tp.statistics()
@@ -189,10 +188,10 @@ def audit_drive(store: Store, drive: str, thresholds: Thresholds | None = None, 
     """
     thresholds = thresholds or Thresholds()
     ranges = _check_ranges(ranges_m)
-    row = records.find_drive(store.db, str(drive))
+    row = store.find_drive(str(drive))
     if row is None:
         raise NotFoundError(f"no drive {drive!r}", "drive")
-    ids = [r["id"] for r in records.pair_ids(store.db, row["id"])]
+    ids = [r["id"] for r in store.pair_ids(row["id"])]
     iterator = ids
     if progress:
         from tqdm import tqdm
@@ -210,7 +209,7 @@ def audit_drive(store: Store, drive: str, thresholds: Thresholds | None = None, 
         hist_counts += np.array(h["counts"])
         below += h["below"]
         above += h["above"]
-    runs = records.ingest_runs(store.db, row["id"])
+    runs = store.ingest_runs(row["id"])
     skipped = Counter()
     for run in runs:
         for reason, n in ((run.get("report") or {}).get("skipped_by_reason") or {}).items():
@@ -239,7 +238,7 @@ def audit_drive(store: Store, drive: str, thresholds: Thresholds | None = None, 
         "drive": {"id": row["id"], "name": row["name"]},
         "thresholds": asdict(thresholds), "ranges_m": ranges, "sigma_px": float(sigma_px),
         "summary": summary, "failing_pairs": failing, "pairs": pairs,
-        "resections": [dict(r, current=bool(r["current"])) for r in records.resection_poses(store.db, row["id"])],
+        "resections": [dict(r, current=bool(r["current"])) for r in store.resection_poses(row["id"])],
         "ingest": {"runs": [{k: run[k] for k in ("id", "started_at", "finished_at", "stored", "skipped")}
                             for run in runs],
                    "skipped_by_reason": dict(sorted(skipped.items())),
@@ -250,4 +249,4 @@ def audit_drive(store: Store, drive: str, thresholds: Thresholds | None = None, 
 
 def drive_names(store: Store) -> list[str]:
     """Names of every stored drive, in id order."""
-    return [r["name"] for r in store.db["drive"].rows_where(order_by="id")]
+    return store.drive_names()

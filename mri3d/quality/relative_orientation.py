@@ -33,7 +33,6 @@ import numpy as np
 from mri3d.adjustment.errors import DegenerateGeometry, InvalidInput
 from mri3d.adjustment.relative_orientation import relative_orientation
 from mri3d.catalog import check_id
-from mri3d.db import records
 from mri3d.db.store import Store
 from mri3d.errors import GeometryError, InputError, NotFoundError
 from mri3d.measure.rays import load_camera
@@ -47,7 +46,7 @@ SIGMA_PX = 0.5  # a-priori tie-point noise per coordinate (weights only; sigma0 
 
 def pair_relative_orientation(store: Store, pair_id: int, threshold_px: float = THRESHOLD_PX) -> dict:
     """JSON-ready relative-orientation check of a stored pair (see the module docstring)."""
-    row = records.get_pair(store.db, check_id(pair_id, "pair_id"))
+    row = store.get_pair(check_id(pair_id, "pair_id"))
     if row is None:
         raise NotFoundError(f"no pair with id {pair_id}", "pair_id")
     left, right = load_camera(store, row["left_image_id"]), load_camera(store, row["right_image_id"])

@@ -124,7 +124,6 @@ def resect_stored_image(store, image_id: int, points: list[ControlPoint], crs: s
     """Resect a stored image with its own camera, in its project's ENU frame; ``apply`` makes the result the
     image's current pose (source ``resection``), the earlier (direct) pose kept on record."""
     from mri3d.catalog import project_frame
-    from mri3d.db import records
     from mri3d.measure.rays import load_camera
 
     cam = load_camera(store, image_id)
@@ -135,9 +134,9 @@ def resect_stored_image(store, image_id: int, points: list[ControlPoint], crs: s
     out["applied"] = False
     if apply:
         p = out["position"]
-        with store.write() as db:
-            out["pose_id"] = records.set_current_pose(
-                db, image_id, "resection", np.array(out["T_enu_from_cam"]), np.array(out["covariance"]["matrix"]),
+        with store.write() as tx:
+            out["pose_id"] = tx.set_current_pose(
+                image_id, "resection", np.array(out["T_enu_from_cam"]), np.array(out["covariance"]["matrix"]),
                 f"{out['control_points']} control points, sigma0 {out['sigma0_px']:.3f} px",
                 p["lat_deg"], p["lon_deg"], p["h_m"])
         out["applied"] = True

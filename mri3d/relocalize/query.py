@@ -71,9 +71,6 @@ from mri3d.adjustment.resection import (
     resect,
 )
 from mri3d.catalog import project_frame
-from mri3d.db import features as feature_rows
-from mri3d.db import landmarks as landmark_rows
-from mri3d.db import records
 from mri3d.db.store import Store
 from mri3d.errors import GeometryError, InputError, UnsupportedMediaError
 from mri3d.frames.geodesy import near_box
@@ -81,7 +78,7 @@ from mri3d.measure.rays import load_camera
 from mri3d.quality.resection import pose_report
 from mri3d.relocalize.retrieval import index_for, vlad
 from mri3d.sources.exif import camera_from_exif, read_exif
-from mri3d.vision.features import extract, match
+from mri3d.vision.features import RATIO, extract, match
 from mri3d.vision.rectification import undistorted_pixels
 
 QUERY_MAX_SIDE_PX = 1024     # the photo's features are extracted at most this large (SIFT is half the query time)
@@ -162,13 +159,13 @@ def _prior_ids(store: Store, prior: dict) -> list[int]:
         raise InputError("needs lat_deg, lon_deg and optionally radius_m", "prior") from exc
     if not (-90 <= lat <= 90 and -180 <= lon <= 180 and 0 < radius < 1e6):
         raise InputError("lat_deg in [-90, 90], lon_deg in [-180, 180], 0 < radius_m < 1e6", "prior")
-    return [r["id"] for r in records.image_ids(store.db, bbox=near_box(lat, lon, radius))]
+    return [r["id"] for r in store.image_ids(bbox=near_box(lat, lon, radius))]
 
 
 def _candidate(store: Store, cam, score: float, desc: np.ndarray, ratio: float) -> Candidate | None:
     """The photo's matches with the landmarks of one stored image (``cam``: its StoredCamera)."""
-    lms = landmark_rows.get_landmarks(store.db, cam.image_id)
-    feats = feature_rows.get_features(store.db, cam.image_id)
+    lms = store.get_landmarks(cam.image_id)
+    feats = store.get_features(cam.image_id)
     if lms is None or feats is None or len(lms[0]) < 2:
         return None
     idx, xyz, cov = lms
@@ -281,7 +278,7 @@ def _stored_pose_factor(store: Store, refs: list, X: np.ndarray, attitude_only: 
     F = np.zeros((3 * len(X), 6 * len(keys)))
     for k, key in enumerate(keys):
         kind, ref_id = key
-        image_id = store.one("SELECT left_image_id FROM pair WHERE id = ?", [ref_id])["left_image_id"] \
+        image_id = store.get_pair(ref_id)["left_image_id"] \
             if kind == "pair" else ref_id
         cam = load_camera(store, image_id)
         cov = 0.5 * (cam.covariance + cam.covariance.T)
@@ -302,7 +299,7 @@ def _stored_pose_factor(store: Store, refs: list, X: np.ndarray, attitude_only: 
 
 
 def relocalize(store: Store, image_bytes, camera: dict | None = None, prior: dict | None = None,
-               use_exif: bool = True, retrieve: int = 10, min_inliers: int = 20, ratio: float = 0.8,
+               use_exif: bool = True, retrieve: int = 10, min_inliers: int = 20, ratio: float = RATIO,
                sigma_px: float = 1.0, max_side_px: int = QUERY_MAX_SIDE_PX) -> dict:
     """The pose of a new photo from the stored landmarks (see the module docstring).
 

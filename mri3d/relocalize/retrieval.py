@@ -25,7 +25,6 @@ from pathlib import Path
 import faiss
 import numpy as np
 
-from mri3d.db import landmarks as landmark_rows
 from mri3d.vision.features import root_sift
 
 VOCABULARY_NAME = "vlad_k64"
@@ -98,12 +97,12 @@ _lock = threading.Lock()
 def index_for(store) -> RetrievalIndex:
     """The database's retrieval index, rebuilt only when vectors were added or removed."""
     key = str(store.path)
-    gen = landmark_rows.generation(store.db)
+    gen = store.retrieval_generation()
     with _lock:
         hit = _cache.get(key)
         if hit is not None and hit[0] == gen:
             return hit[1]
-    ids, vecs = landmark_rows.vectors(store.db, VOCABULARY_NAME)
+    ids, vecs = store.retrieval_vectors(VOCABULARY_NAME)
     index = RetrievalIndex(ids, vecs)
     with _lock:
         _cache[key] = (gen, index)

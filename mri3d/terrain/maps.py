@@ -28,7 +28,6 @@ import numpy as np
 from tqdm import tqdm
 
 from mri3d.catalog import project_frame
-from mri3d.db import records
 from mri3d.db.store import Store
 from mri3d.errors import InputError, NotFoundError
 from mri3d.measure.rays import load_camera, pair_rectification
@@ -96,12 +95,11 @@ def T_ground_from_cam(T_enu_from_cam: np.ndarray, camera_height_m: float) -> np.
 
 def select_pairs(store: Store, drive_id: int, min_spacing_m: float) -> tuple[list[dict], list[dict]]:
     """(pairs to use, pairs skipped with a reason) in time order (see module docstring)."""
-    items = records.pair_ids(store.db, drive_id)
-    samples = np.array([r["t_s"] for r in store.all("SELECT t_s FROM trajectory_sample WHERE drive_id = ? "
-                                                     "ORDER BY t_s", [drive_id])])
+    items = store.pair_ids(drive_id)
+    samples = store.sample_times(drive_id)
     used, skipped, last_fix, last_pos = [], [], None, None
     for item in sorted(items, key=lambda i: i["t_s"]):
-        pair = records.get_pair(store.db, item["id"])
+        pair = store.get_pair(item["id"])
         left = load_camera(store, pair["left_image_id"])
         position = left.T_enu_from_cam[:3, 3]
         fix = int(np.searchsorted(samples, item["t_s"], side="right")) if len(samples) else None
@@ -155,7 +153,7 @@ def build_terrain(store: Store, drive: str, out_path: str | Path, options: Terra
     from mri3d.terrain.writers import PointCloudWriter, false_colour_by_height, plot_views
 
     options = options or TerrainOptions()
-    row = records.find_drive(store.db, str(drive))
+    row = store.find_drive(str(drive))
     if row is None:
         raise NotFoundError(f"no drive {drive!r}", "drive")
     frame = project_frame(store, row["project_id"])
@@ -216,18 +214,18 @@ def build_terrain(store: Store, drive: str, out_path: str | Path, options: Terra
 
 def record_map(store: Store, report: dict) -> int:
     """Keep a built map on record (path, format, CRS, counts, report); returns its id."""
-    row = records.find_drive(store.db, report["drive"])
+    row = store.find_drive(report["drive"])
     path = Path(report["files"]["cloud"]).resolve()
-    with store.write() as db:
-        return records.insert_terrain_map(db, row["id"], str(path), path.suffix.lstrip(".").lower(),
-                                          report["options"].get("crs"), report["points_written"],
-                                          report["pairs_used"], report)
+    with store.write() as tx:
+        return tx.insert_terrain_map(row["id"], str(path), path.suffix.lstrip(".").lower(),
+                                     report["options"].get("crs"), report["points_written"],
+                                     report["pairs_used"], report)
 
 
 def maps_json(store: Store, map_id: int | None = None) -> list[dict]:
     """Recorded terrain maps with their status, files (and whether they still exist) and counts."""
     out = []
-    for m in records.terrain_maps(store.db, map_id):
+    for m in store.terrain_maps(map_id):
         files = (m["report"] or {}).get("files", {})
         out.append({"id": m["id"], "drive": m["drive_name"], "status": m["status"], "created_at": m["created_at"],
                     "format": m["format"], "crs": m["crs"] or "enu (project frame)", "points": m["points"],

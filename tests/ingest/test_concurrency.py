@@ -99,14 +99,16 @@ def run_together(arg_lists: list[list[str]], go: Path, timeout: float = 120, ext
 
 # Opens the store (creating and migrating a new file) on the signal; lighter than the CLI, so many can race.
 FIRST_OPEN = """
-import os, sys, time
+import os, sqlite3, sys, time
 from mri3d.db.store import Store
 go, db = sys.argv[1:3]
 open(f"{go}.ready.{os.getpid()}", "w").close()
 while not os.path.exists(go):
     time.sleep(0.0002)
 with Store(db) as store:
-    print(store.one("PRAGMA journal_mode")["journal_mode"], store.one("SELECT count(*) AS n FROM pair")["n"])
+    conn = sqlite3.connect(db)  # the journal mode the store left on the file
+    print(conn.execute("PRAGMA journal_mode").fetchone()[0], store.counts()["pair"])
+    conn.close()
 """
 
 

@@ -71,9 +71,9 @@ def test_heights_are_ellipsoidal(karlsruhe_db):
 
 def test_reingest_adds_nothing(karlsruhe_db):
     with Store(karlsruhe_db) as store:
-        before = store.db["pair"].count, store.db["image"].count, store.db["trajectory_sample"].count
+        before = store.counts()["pair"], store.counts()["image"], store.counts()["trajectory_sample"]
         report = ingest(store, load_manifest(FIXTURES / "karlsruhe" / "manifest.json"))
-        after = store.db["pair"].count, store.db["image"].count, store.db["trajectory_sample"].count
+        after = store.counts()["pair"], store.counts()["image"], store.counts()["trajectory_sample"]
     assert report.stored == 0 and report.already_stored == 10
     assert before == after
 

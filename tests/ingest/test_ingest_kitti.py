@@ -2,12 +2,12 @@
 
 import json
 import shutil
+import sqlite3
 
 import numpy as np
 import pytest
 from click.testing import CliRunner
 from conftest import FIXTURES, GEOID_GRID
-from mri3d.db import records
 from mri3d.db.store import Store
 from scipy.spatial.transform import Rotation
 from synthetic.kitti_drive import write_synthetic_drive
@@ -57,7 +57,7 @@ def test_every_stored_pose_is_the_truth(drive, tmp_path):
             assert pair["time"]["origin_s"] + pair["time"]["since_origin_s"] == pytest.approx(
                 drive.frame_times_s[k], abs=1e-6)
             assert pair["time"]["source"].startswith("2011-09-26 ")
-        project = store.one("SELECT * FROM project")
+        project = store.get_project(1)
     assert (project["origin_lat_deg"], project["origin_lon_deg"]) == pytest.approx(drive.origin_lat_lon_h[:2])
     assert project["origin_h_m"] == pytest.approx(drive.origin_lat_lon_h[2], abs=1e-9)
 
@@ -86,15 +86,19 @@ def test_bad_input_is_named_and_the_database_is_unchanged(drive, tmp_path, break
     code, _ = run("ingest", "manifest", FIXTURES / "karlsruhe" / "manifest.json", "--db", db, "--json")
     assert code == 0
     with Store(db) as store:
-        before = records.counts(store.db)
+        before = store.counts()
     drive_dir = copy_drive(drive, tmp_path)
     breakage(drive_dir)
     code, out = ingest(drive_dir, db)
     assert code == 2 and field in out and "Traceback" not in out
     assert len(out.strip().splitlines()) == 1  # one line, not a traceback
     with Store(db) as store:
-        assert records.counts(store.db) == before
-        assert store.one("PRAGMA integrity_check")["integrity_check"] == "ok"
+        assert store.counts() == before
+    conn = sqlite3.connect(db)  # the SQLite file itself is intact
+    try:
+        assert conn.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+    finally:
+        conn.close()
 
 
 def test_missing_and_unreadable_images_skip_their_pairs(drive, tmp_path):
@@ -116,4 +120,4 @@ def test_missing_geoid_grid_is_refused(drive, tmp_path, monkeypatch):
     monkeypatch.setattr(heights, "_search_dirs", lambda: [tmp_path])
     code, out = run("ingest", "kitti", drive.drive_dir, "--db", tmp_path / "db.sqlite")
     assert code == 1 and "geoid" in out and "proj-data" in out
-    assert not (tmp_path / "db.sqlite").exists() or Store(tmp_path / "db.sqlite").db["pair"].count == 0
+    assert not (tmp_path / "db.sqlite").exists() or Store(tmp_path / "db.sqlite").counts()["pair"] == 0

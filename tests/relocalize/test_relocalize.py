@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import json
+import sqlite3
 import time
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
-from mri3d.db import features as feature_rows
 from mri3d.db.store import Store
 
 from mri3d.errors import GeometryError, InputError
@@ -22,6 +22,16 @@ from tests.synthetic.scene import build_scene, look
 
 STRECHA = Path(__file__).resolve().parents[3] / "shared" / "data" / "strecha_fountain_P11"
 ORIGIN = {"lat_deg": 49.0, "lon_deg": 8.4, "h_m": 150.0}
+
+
+def _sql(store: Store, sql: str, args=()) -> list[tuple]:
+    """Run one statement on the store's SQLite file directly (the test inspects or alters the storage itself)."""
+    conn = sqlite3.connect(store.path)
+    try:
+        with conn:
+            return conn.execute(sql, args).fetchall()
+    finally:
+        conn.close()
 
 
 def rotation_error_deg(R_a, R_b) -> float:
@@ -62,7 +72,7 @@ def synthetic(tmp_path_factory):
     store = Store(tmp / "db.sqlite")
     report = ingest(store, load_manifest(photo_set(tmp, camera, images)))
     assert report.stored == 6, report.summary()
-    assert feature_rows.images_without_features(store.db) == []  # stored at ingest, with the pair
+    assert store.images_missing("feature") == []  # stored at ingest, with the pair
     assert index_images(store) == {"features": 0, "landmarks": 0, "vectors": 0}
     T_new = look([5.1, 0.35, 0.25], 24.0, -8.0)  # between the stored views, off their track
     ok, png = cv2.imencode(".png", scene.render(K_SYN, T_new, SIZE, gray=True))
@@ -72,10 +82,10 @@ def synthetic(tmp_path_factory):
 
 def test_features_roundtrip_and_full_resolution_keypoints(synthetic):
     store, _, png = synthetic
-    kp, desc = feature_rows.get_features(store.db, 1)
+    kp, desc = store.get_features(1)
     assert kp.dtype == np.float32 and desc.dtype == np.uint8 and kp.shape[1] == 2 and desc.shape[1] == 128
-    row = store.one("SELECT count, max_side_px FROM feature WHERE image_id = 1")
-    assert row["count"] == len(kp) > 500 and row["max_side_px"] == 1600
+    [(count, max_side_px)] = _sql(store, "SELECT count, max_side_px FROM feature WHERE image_id = 1")
+    assert count == len(kp) > 500 and max_side_px == 1600
     gray = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_GRAYSCALE)
     kp_full, d_full = extract(gray)
     kp_half, d_half = extract(gray, max_side_px=400)  # half resolution, keypoints scaled back
@@ -224,7 +234,7 @@ def test_look_alike_places_are_refused_and_a_prior_resolves_them(synthetic, tmp_
     from mri3d.frames.geodesy import LocalFrame
 
     store, T_true, png = synthetic
-    rows = [store.one("SELECT source_path FROM image WHERE id = ?", [i])["source_path"] for i in range(1, 7)]
+    rows = [store.get_image(i)["source_path"] for i in range(1, 7)]
     stored = [look([2.0 * k, -1.0 + 0.4 * k, 0.0], 35.0 - 4 * k, -12.0) for k in range(6)]
     images = [(p, T) for p, T in zip(rows, stored)]
     for p, T in zip(rows, stored):
@@ -251,26 +261,24 @@ def test_look_alike_places_are_refused_and_a_prior_resolves_them(synthetic, tmp_
 def test_index_brings_an_old_database_to_what_ingest_stores(synthetic, tmp_path):
     """Ingest without features (an older database), then `mri3d index`: the same features, landmarks and
     vectors as ingest computes (same images, same code path), and the photo relocalises the same."""
-    from mri3d.db import landmarks as landmark_rows
-
     from mri3d.relocalize.index import index_images
 
     store, T_true, png = synthetic
-    rows = [store.one("SELECT source_path FROM image WHERE id = ?", [i])["source_path"] for i in range(1, 7)]
+    rows = [store.get_image(i)["source_path"] for i in range(1, 7)]
     stored = [look([2.0 * k, -1.0 + 0.4 * k, 0.0], 35.0 - 4 * k, -12.0) for k in range(6)]
     camera = {"K": K_SYN.tolist(), "size_px": list(SIZE), "dist": [0, 0, 0, 0, 0]}
     with Store(tmp_path / "old.sqlite") as old:
         ingest(old, load_manifest(photo_set(tmp_path, camera, list(zip(rows, stored)))), features=False)
-        assert old.one("SELECT count(*) AS n FROM feature")["n"] == 0
+        assert old.images_with_features_among(range(1, 7)) == []
         with pytest.raises(GeometryError, match="retrieval vector"):
             relocalize(old, png, camera={"K": K_SYN.tolist()})
         done = index_images(old)
         assert done == {"features": 6, "landmarks": 6, "vectors": 6}
         assert index_images(old) == {"features": 0, "landmarks": 0, "vectors": 0}
         for i in range(1, 7):
-            a, b = feature_rows.get_features(old.db, i), feature_rows.get_features(store.db, i)
+            a, b = old.get_features(i), store.get_features(i)
             assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
-            la, lb = landmark_rows.get_landmarks(old.db, i), landmark_rows.get_landmarks(store.db, i)
+            la, lb = old.get_landmarks(i), store.get_landmarks(i)
             assert len(la[0]) > 100 and abs(len(la[0]) - len(lb[0])) <= 0.2 * len(lb[0])
         r = relocalize(old, png, camera={"K": K_SYN.tolist()})
         assert np.linalg.norm(np.array(r["position"]["enu_m"]) - T_true[:3, 3]) < 0.05
@@ -289,8 +297,7 @@ def test_stored_pose_error_moves_a_photo_taken_from_the_stored_camera_by_exactly
     cam = load_camera(store, 1)
     S = np.diag([0.3, 0.2, 0.5, 1e-4, 2e-4, 3e-4]) ** 2
     S[0, 4] = S[4, 0] = 0.5 * 0.3 * 2e-4
-    with store.write() as db:
-        db.execute("UPDATE pose SET covariance = ? WHERE image_id = 1", [json.dumps(S.tolist())])
+    _sql(store, "UPDATE pose SET covariance = ? WHERE image_id = 1", [json.dumps(S.tolist())])
     try:
         rng = np.random.default_rng(5)
         T = load_camera(store, 1).T_enu_from_cam
@@ -302,8 +309,7 @@ def test_stored_pose_error_moves_a_photo_taken_from_the_stored_camera_by_exactly
         out = pose_covariance_from_points(cam.K, T, X, factor=F)
         assert np.allclose(out, S, rtol=1e-6, atol=1e-15)
     finally:
-        with store.write() as db:
-            db.execute("UPDATE pose SET covariance = ? WHERE image_id = 1", [json.dumps(cam.covariance.tolist())])
+        _sql(store, "UPDATE pose SET covariance = ? WHERE image_id = 1", [json.dumps(cam.covariance.tolist())])
 
 
 def test_exif_focal_and_gnss_are_used_when_no_camera_is_given(synthetic):

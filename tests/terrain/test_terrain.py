@@ -168,15 +168,20 @@ def test_migration_adds_the_terrain_table_to_an_old_database(tmp_path):
                  "VALUES ('p', 49, 8, 100, 'then')")
     conn.close()
     with Store(tmp_path / "old.sqlite") as store:
-        assert store.db["terrain_map"].exists()
-        assert store.one("SELECT name FROM project")["name"] == "p"
-        names = [m["name"] for m in store.all("SELECT name FROM _sqlite_migrations")]
-        assert names[:2] == ["0001_core", "0002_terrain_map"] and not migrations.pending(store.db)
+        assert store.terrain_maps() == []  # the table exists now
+        assert store.get_project(1)["name"] == "p"
+    db = Database(tmp_path / "old.sqlite")  # the migrations on record in the file itself
+    try:
+        names = [m["name"] for m in db.query("SELECT name FROM _sqlite_migrations")]
+        assert names[:2] == ["0001_core", "0002_terrain_map"] and not migrations.pending(db)
+        assert db["terrain_map"].exists()
+    finally:
+        db.close()
 
 
 def test_pairs_sharing_one_gnss_fix_are_not_all_added(tmp_path):
     """A camera at ~10 Hz over a GNSS at ~5 Hz (every other INS row kept): every second pair shares a fix."""
-    from test_manifest import absolute
+    from conftest import absolute
 
     m = absolute(json.loads(KARLSRUHE_MANIFEST.read_text()))
     rows = open(m["trajectory"]["path"]).read().splitlines()
