@@ -1,26 +1,25 @@
 """SIFT tie points between the two images of a stored pair, and their y-parallax.
 
-Keypoints are matched with Lowe's ratio test and a mutual check, in the raw
-images; each match is then mapped into the pair's rectified frame, where the
-y-parallax of a tie point is ``v_left - v_right`` (pixels). Matches far from
-the epipolar band (``max_abs_y_px``) are dropped as outliers before the
-statistics, and counted.
+The tie points are the matches of the one SIFT matcher (:func:`mri3d.vision.features.match`: RootSIFT,
+Lowe's ratio test ``RATIO``, mutual check) between the features stored for each image at ingest
+(``Store.get_features``); an image stored without features (``ingest --no-features``) has them
+extracted from its file by :func:`mri3d.vision.features.extract`, the function ingest uses, so both
+give the same tie points. Keypoints are in raw full-resolution pixels; each match is then mapped into the
+pair's rectified frame, where the y-parallax of a tie point is ``v_left - v_right`` (pixels). Matches
+far from the epipolar band (``max_abs_y_px``) are dropped as outliers before the statistics, and counted.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
 from mri3d.catalog import check_id
-from mri3d.db import records
 from mri3d.db.store import Store
 from mri3d.errors import NotFoundError
-from mri3d.measure.rays import load_camera, pair_rectification, read_gray
-
-RATIO = 0.75
+from mri3d.measure.rays import StoredCamera, load_camera, pair_rectification, read_gray
+from mri3d.vision.features import MAX_FEATURES, MAX_SIDE_PX, RATIO, extract, match
 
 
 @dataclass(frozen=True)
@@ -57,30 +56,31 @@ class TiePoints:
                 "rms_m": float(np.sqrt(np.nanmean(y_m**2))) if np.any(np.isfinite(y_m)) else None}
 
 
-def sift_matches(left: np.ndarray, right: np.ndarray, max_features: int = 4000) -> tuple[np.ndarray, np.ndarray]:
-    """(N, 2), (N, 2) matched keypoint pixels: plain SIFT (L2), ratio test and mutual check."""
-    sift = cv2.SIFT_create(nfeatures=max_features)
-    kl, dl = sift.detectAndCompute(left, None)
-    kr, dr = sift.detectAndCompute(right, None)
-    if dl is None or dr is None or len(kl) < 2 or len(kr) < 2:
-        return np.zeros((0, 2)), np.zeros((0, 2))
-    matcher = cv2.BFMatcher(cv2.NORM_L2)
-    forward = matcher.knnMatch(dl, dr, k=2)
-    backward = {m.queryIdx: m.trainIdx for m in matcher.match(dr, dl)}
-    good = [m for m, n in (p for p in forward if len(p) == 2)
-            if m.distance < RATIO * n.distance and backward.get(m.trainIdx) == m.queryIdx]
-    uv_l = np.array([kl[m.queryIdx].pt for m in good]).reshape(-1, 2)
-    uv_r = np.array([kr[m.trainIdx].pt for m in good]).reshape(-1, 2)
-    return uv_l, uv_r
+def image_features(store: Store, camera: StoredCamera) -> tuple[np.ndarray, np.ndarray]:
+    """(keypoints (N, 2) float32 raw full-resolution pixels, descriptors (N, 128) uint8) of a stored image:
+    the stored features, else :func:`~mri3d.vision.features.extract` on its file (ingest's parameters)."""
+    stored = store.get_features(camera.image_id)
+    if stored is not None:
+        return stored
+    return extract(read_gray(camera), MAX_SIDE_PX, MAX_FEATURES)
 
 
-def pair_tie_points(store: Store, pair_id: int, max_abs_y_px: float = 10.0) -> TiePoints:
-    """SIFT tie points of a stored pair in its rectified frame (see module docstring)."""
-    row = records.get_pair(store.db, check_id(pair_id, "pair_id"))
+def matched_pixels(features_left, features_right, ratio: float = RATIO) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 2), (N, 2) float64 pixels of the matched keypoints (:func:`~mri3d.vision.features.match`)."""
+    (kp_l, desc_l), (kp_r, desc_r) = features_left, features_right
+    pairs = match(desc_l, desc_r, ratio)
+    return (np.asarray(kp_l, float)[pairs[:, 0]].reshape(-1, 2),
+            np.asarray(kp_r, float)[pairs[:, 1]].reshape(-1, 2))
+
+
+def pair_tie_points(store: Store, pair_id: int, max_abs_y_px: float = 10.0, ratio: float = RATIO) -> TiePoints:
+    """SIFT tie points of a stored pair in its rectified frame (see the module docstring); ``ratio`` is for
+    benchmarks that sweep it (``bench/tie_points.py``), the service always uses ``RATIO``."""
+    row = store.get_pair(check_id(pair_id, "pair_id"))
     if row is None:
         raise NotFoundError(f"no pair with id {pair_id}", "pair_id")
     left, right = load_camera(store, row["left_image_id"]), load_camera(store, row["right_image_id"])
-    uv_l, uv_r = sift_matches(read_gray(left), read_gray(right))
+    uv_l, uv_r = matched_pixels(image_features(store, left), image_features(store, right), ratio)
     rect = pair_rectification(left, right)
     if len(uv_l):
         rl, rr = rect.rect_from_raw("left", uv_l), rect.rect_from_raw("right", uv_r)

@@ -34,7 +34,7 @@ import numpy as np
 
 from mri3d.adjustment.intersection import intersect_two_views
 from mri3d.frames.rotations import skew
-from mri3d.vision.features import match
+from mri3d.vision.features import RATIO, match
 from mri3d.vision.rectification import undistorted_pixels
 
 EPIPOLAR_PX = 2.0        # largest symmetric epipolar distance of a match, feature pixels
@@ -86,7 +86,7 @@ def epipolar_distance_px(view_a: View, view_b: View, uv_a: np.ndarray, uv_b: np.
 
 
 def two_view_landmarks(view_a: View, view_b: View, features_a, features_b, max_side_px: int,
-                       ratio: float = 0.8) -> TwoViewLandmarks:
+                       ratio: float = RATIO) -> TwoViewLandmarks:
     """Landmarks seen by two posed images; ``features_*`` are (keypoints (N, 2), descriptors (N, 128))."""
     (kp_a, desc_a), (kp_b, desc_b) = features_a, features_b
     pairs = match(desc_a, desc_b, ratio)

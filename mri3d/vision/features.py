@@ -1,4 +1,8 @@
-"""Local features for relocalisation: SIFT keypoints and descriptors, stored per image, RootSIFT at match time.
+"""SIFT features and the one SIFT matcher: keypoints and descriptors stored per image, RootSIFT at match time.
+
+Every SIFT match in mri3d goes through :func:`match`: the tie points of audits and relative orientation
+(:mod:`mri3d.quality.tie_points`), the stereo landmarks and the relocalisation of a photo
+(:mod:`mri3d.relocalize`). Only :func:`extract` creates a SIFT detector.
 
 ``extract`` runs SIFT on a copy of the image downscaled so its longer side is at
 most ``max_side_px`` and returns keypoints in FULL-resolution raw pixels
@@ -6,7 +10,15 @@ most ``max_side_px`` and returns keypoints in FULL-resolution raw pixels
 keypoints can be used with the stored camera directly. The descriptors are
 OpenCV's SIFT descriptors rounded to uint8 (what is stored); ``match`` applies
 the RootSIFT normalisation (L1-normalise, square root; Arandjelovic &
-Zisserman 2012) to both sides before Lowe's ratio test and a mutual check.
+Zisserman 2012) to both sides before Lowe's ratio test (``RATIO``) and a mutual check.
+
+``RATIO`` = 0.8 (Lowe 2004's own threshold), for relocalisation and tie points alike. Relocalisation
+was measured with 0.8 (a stricter ratio leaves fewer inliers, and photos seen from afar are refused for
+too few inliers; not re-measured at 0.75). On the 40 Karlsruhe pairs (``bench/tie_points.py``, section
+``ratio_sweep``) 0.75 keeps 6 % fewer tie points and lowers the drive's median |y-parallax| from 0.248
+to 0.239 px and its RMS median from 0.69 to 0.63 px: the ratio sets how many near-epipolar mismatches
+stay in, so the audit's y-parallax is an upper bound on the calibration's, slightly looser at 0.8; no
+pair's verdict changes (none above 1 px RMS at either).
 
 OpenCV's SIFT gives a keypoint with several dominant orientations once per orientation: 31-36 % of its
 keypoints share their pixel with another (measured on the Karlsruhe and synthetic images). They are one
@@ -23,6 +35,7 @@ import numpy as np
 
 MAX_SIDE_PX = 1600
 MAX_FEATURES = 4000
+RATIO = 0.8          # Lowe's ratio test of every SIFT match (see the module docstring)
 
 
 def extract(gray_image: np.ndarray, max_side_px: int = MAX_SIDE_PX,
@@ -68,7 +81,7 @@ def root_sift(desc: np.ndarray) -> np.ndarray:
     return np.sqrt(d / (d.sum(axis=1, keepdims=True) + 1e-7))
 
 
-def match(desc_a: np.ndarray, desc_b: np.ndarray, ratio: float = 0.8) -> np.ndarray:
+def match(desc_a: np.ndarray, desc_b: np.ndarray, ratio: float = RATIO) -> np.ndarray:
     """(M, 2) int index pairs (i in a, j in b): RootSIFT, Lowe's ratio test a -> b and the mutual best match b -> a.
 
     Exact nearest neighbours by FAISS (BLAS inner products of the unit RootSIFT vectors: squared

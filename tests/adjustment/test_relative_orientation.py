@@ -144,7 +144,7 @@ def test_karlsruhe_stored_calibration_holds(karlsruhe_db):
     from mri3d.db.store import Store
 
     with Store(karlsruhe_db) as store:
-        ids = [r["id"] for r in store.db.query("SELECT id FROM pair ORDER BY id")]
+        ids = [r["id"] for r in store.pair_ids()]
         reports = [pair_relative_orientation(store, i) for i in ids]
     assert len(reports) == 10
     for r in reports:
@@ -156,7 +156,7 @@ def test_karlsruhe_stored_calibration_holds(karlsruhe_db):
         # roll about the baseline (x) and kappa (z): the angles that make y-parallax directly
         assert abs(change[0]) < 0.1 and abs(change[2]) < 0.1
         # about the vertical (y) the coplanarity condition sees only an x*y saddle of the
-        # y-parallax; the Karlsruhe images carry one worth ~0.2 deg (measured 0.19-0.24, every pair)
+        # y-parallax; the Karlsruhe images carry one worth ~0.2 deg (measured 0.18-0.26, every pair)
         assert abs(change[1]) < 0.3
         assert r["y_parallax_estimated"]["rms_px"] <= r["y_parallax_stored"]["rms_px"]
         assert 0.1 < r["sigma0_px"] < 0.3
