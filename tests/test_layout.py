@@ -91,7 +91,7 @@ def test_the_arrows_of_design_md_hold(installed):
     lint = Path(sys.executable).with_name("lint-imports")
     out = run_in(installed, str(lint), str(ROOT / "pyproject.toml"), "--no-cache")
     assert out.returncode == 0, out.stdout[-4000:] + out.stderr[-2000:]
-    assert "BROKEN" not in out.stdout and out.stdout.count("KEPT") >= 3
+    assert "BROKEN" not in out.stdout and out.stdout.count("KEPT") >= 5
 
 
 def test_no_import_circles(installed):

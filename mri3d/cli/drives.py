@@ -1,4 +1,4 @@
-"""Command line: ingest drives, list and show the stored pairs and images, draw a drive's map, serve the HTTP API."""
+"""Command line: ingest drives, list and show the stored pairs and images, draw a drive's map."""
 
 from __future__ import annotations
 
@@ -217,25 +217,3 @@ def map_(db_path, out_file, drive):
         except ValueError as exc:
             raise InputError(str(exc), "drive") from exc
     click.echo(f"wrote {path}")
-
-
-# ---- serving ------------------------------------------------------------------------
-
-@main.command("serve")
-@db_option
-@click.option("--host", default="127.0.0.1", show_default=True, help="Interface to bind; loopback unless told.")
-@click.option("--port", default=8000, show_default=True)
-@click.option("--threads", default=4, show_default=True)
-@reports_errors
-def serve(db_path, host, port, threads):
-    """Serve the HTTP API under waitress."""
-    import waitress
-
-    from mri3d.api.app import create_app
-
-    with open_store(db_path) as store:  # create and migrate before the first request
-        from mri3d.relocalize.retrieval import index_for
-
-        index_for(store)  # build the relocalisation index now, not in the first query (4 s at 10,000 images)
-    click.echo(f"mri3d: serving {db_path} on http://{host}:{port}/api/v1/ (OpenAPI: /api/v1/openapi.json)")
-    waitress.serve(create_app({"DB_PATH": db_path}), host=host, port=port, threads=threads)
