@@ -1,5 +1,6 @@
 """Shared fixtures: paths to the bundled real data and a Karlsruhe database built once per session."""
 
+import copy
 from pathlib import Path
 
 import pytest
@@ -9,6 +10,18 @@ FIXTURES = ROOT / "fixtures"
 SHARED = ROOT.parent / "shared" / "data"
 GEOID_GRID = FIXTURES / "geoid" / "egm96_15_central_europe.gtx"
 KARLSRUHE_MANIFEST = FIXTURES / "karlsruhe" / "manifest.json"
+
+
+def absolute(manifest: dict) -> dict:
+    """The Karlsruhe manifest with every path made absolute, so it can be written anywhere."""
+    base = KARLSRUHE_MANIFEST.parent
+    m = copy.deepcopy(manifest)
+    m["trajectory"]["path"] = str((base / m["trajectory"]["path"]).resolve())
+    m["trajectory"]["geoid_grid"] = str((base / m["trajectory"]["geoid_grid"]).resolve())
+    for p in m["pairs"]:
+        p["left"] = str((base / p["left"]).resolve())
+        p["right"] = str((base / p["right"]).resolve())
+    return m
 
 
 @pytest.fixture(scope="session")

@@ -34,7 +34,7 @@ from pathlib import Path
 
 import pytest
 from conftest import FIXTURES, KARLSRUHE_MANIFEST
-from test_manifest import absolute
+from conftest import absolute
 
 INSDATA = FIXTURES / "karlsruhe" / "2010_03_09_drive_0023" / "2010_03_09_drive_0023_Images" / "insdata.txt"
 SUFFIXES = {"image/png": ".png", "image/jpeg": ".jpg", "image/tiff": ".tif"}

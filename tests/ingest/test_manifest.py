@@ -1,12 +1,10 @@
 """The manifest format: every bad field named, nothing stored on error, photo sets and NMEA trajectories."""
 
-import copy
 import json
 
 import numpy as np
 import pytest
-from conftest import FIXTURES, KARLSRUHE_MANIFEST
-from mri3d.db import records
+from conftest import FIXTURES, KARLSRUHE_MANIFEST, absolute
 from mri3d.db.store import Store
 
 from mri3d.catalog import image_json
@@ -17,17 +15,6 @@ from mri3d.ingest.manifest import load_manifest
 from mri3d.sources.nmea import read_nmea
 
 BASE = KARLSRUHE_MANIFEST.parent
-
-
-def absolute(manifest: dict) -> dict:
-    """The Karlsruhe manifest with every path made absolute, so it can be written anywhere."""
-    m = copy.deepcopy(manifest)
-    m["trajectory"]["path"] = str((BASE / m["trajectory"]["path"]).resolve())
-    m["trajectory"]["geoid_grid"] = str((BASE / m["trajectory"]["geoid_grid"]).resolve())
-    for p in m["pairs"]:
-        p["left"] = str((BASE / p["left"]).resolve())
-        p["right"] = str((BASE / p["right"]).resolve())
-    return m
 
 
 @pytest.fixture
@@ -102,22 +89,22 @@ def test_bad_images_skip_their_pair_and_the_rest_is_stored(tmp_path, manifest):
         assert report["stored"] == 7
         assert report["skipped_by_reason"] == {"image_size_mismatch": 1, "missing_image": 1, "unreadable_image": 1}
         assert {s["frame"] for s in report["skipped_items"]} == {"000002", "000004", "000006"}
-        assert store.db["image"].count == 14 and store.db["pair"].count == 7
+        assert store.counts()["image"] == 14 and store.counts()["pair"] == 7
         # fixed input, rerun: the three come in, nothing is doubled
         fixed = absolute(json.loads(KARLSRUHE_MANIFEST.read_text()))
         again = ingest(store, load_manifest(write(tmp_path, fixed, "fixed.json"))).summary()
         assert again["stored"] == 3 and again["already_stored"] == 7
-        assert store.db["pair"].count == 10
+        assert store.counts()["pair"] == 10
 
 
 def test_a_changed_calibration_under_the_same_rig_name_is_refused(tmp_path, manifest):
     with Store(tmp_path / "db.sqlite") as store:
         ingest(store, load_manifest(write(tmp_path, manifest)))
-        before = records.counts(store.db)
+        before = store.counts()
         manifest["rig"]["cameras"]["left"]["K"][0][0] += 1.0
         with pytest.raises(InputError, match="different calibration"):
             ingest(store, load_manifest(write(tmp_path, manifest, "changed.json")))
-        assert records.counts(store.db) == before
+        assert store.counts() == before
 
 
 def test_photo_set_with_known_poses(tmp_path):
@@ -140,8 +127,8 @@ def test_photo_set_with_known_poses(tmp_path):
                      "sigma_position_m": 0.02, "sigma_attitude_deg": 0.05} for k, T in enumerate(poses)]}
     with Store(tmp_path / "db.sqlite") as store:
         report = ingest(store, load_manifest(write(tmp_path, m)))
-        assert report.stored == 3 and store.db["pair"].count == 0
-        assert store.db["blob"].count == 1  # the same file three times is stored once
+        assert report.stored == 3 and store.counts()["pair"] == 0
+        assert store.counts()["blob"] == 1  # the same file three times is stored once
         for k, T in enumerate(poses):
             j = image_json(store, k + 1)
             np.testing.assert_allclose(np.array(j["T_enu_from_cam"]), T, atol=1e-12)  # re-orthonormalised

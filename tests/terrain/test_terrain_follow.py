@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 from conftest import KARLSRUHE_MANIFEST
 from mri3d.db.store import Store
-from test_manifest import absolute
+from conftest import absolute
 
 from mri3d.ingest.drive import ingest
 from mri3d.ingest.manifest import load_manifest
