@@ -46,8 +46,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import DegenerateGeometry, InvalidInput
 from . import so3
+from .errors import DegenerateGeometry, InvalidInput
 from .gauss_newton import gauss_newton
 from .intersection import _array, _sym
 from .so3 import skew

@@ -33,8 +33,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from .errors import DegenerateGeometry, InvalidInput
 from . import so3
+from .errors import DegenerateGeometry, InvalidInput
 from .gauss_newton import gauss_newton
 from .intersection import _array, _sigma, _sym
 from .intersection import _require_in_front as _require_point_in_front

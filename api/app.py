@@ -17,11 +17,11 @@ from importlib.metadata import version
 from apiflask import APIBlueprint, APIFlask
 from flask import current_app, request, send_file, url_for
 from marshmallow import RAISE
+
+from mri3d import catalog
 from mri3d.api import audit_views, measure_views, problems, relocalize_views, terrain_views
 from mri3d.api.context import close_store, get_store, stored_id
 from mri3d.api.schemas import CrsQuery, Health, Image, ImagePage, Pair, PairPage, PairsQuery, Problem
-
-from mri3d import catalog
 from mri3d.errors import StorageError
 
 IMMUTABLE_MAX_AGE_S = 365 * 24 * 3600

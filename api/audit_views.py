@@ -10,8 +10,8 @@ from apiflask import APIBlueprint, Schema
 from apiflask.fields import Float, Integer
 from apiflask.validators import Range
 from marshmallow import RAISE
-from mri3d.api.context import get_store
 
+from mri3d.api.context import get_store
 from mri3d.quality import audit
 
 bp = APIBlueprint("audit", __name__, url_prefix="/api/v1/audit", tag="audit")

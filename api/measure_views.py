@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from apiflask import APIBlueprint
 from marshmallow import RAISE
+
 from mri3d.api.context import get_store
 from mri3d.api.measure_schemas import (
     AccuracyRequest,
@@ -18,7 +19,6 @@ from mri3d.api.measure_schemas import (
     ResectionRequest,
     ResectionResult,
 )
-
 from mri3d.measure import accuracy
 from mri3d.measure import rays as measure
 from mri3d.quality import resection

@@ -6,8 +6,8 @@ import json
 
 from apiflask import APIBlueprint
 from flask import request
-from mri3d.api.context import get_store
 
+from mri3d.api.context import get_store
 from mri3d.errors import InputError
 
 bp = APIBlueprint("relocalize", __name__, url_prefix="/api/v1", tag="relocalize")

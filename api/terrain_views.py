@@ -6,8 +6,8 @@ from pathlib import Path
 
 from apiflask import APIBlueprint
 from flask import send_file
-from mri3d.api.context import get_store
 
+from mri3d.api.context import get_store
 from mri3d.errors import NotFoundError, StorageError
 from mri3d.terrain import maps as terrain
 

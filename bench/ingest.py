@@ -43,9 +43,9 @@ sys.path[:0] = [str(ROOT), str(ROOT / "bench")]
 
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
-from mri3d.db.store import Store  # noqa: E402
 from provenance import provenance, write_result  # noqa: E402
 
+from mri3d.db.store import Store  # noqa: E402
 from mri3d.ingest.drive import ingest  # noqa: E402
 from mri3d.ingest.manifest import load_manifest  # noqa: E402
 

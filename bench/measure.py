@@ -32,7 +32,6 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from mri3d.db.store import Store  # noqa: E402
-
 from mri3d.errors import GeometryError  # noqa: E402
 from mri3d.ingest.drive import ingest  # noqa: E402
 from mri3d.ingest.manifest import load_manifest  # noqa: E402

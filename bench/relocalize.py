@@ -54,12 +54,12 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(ROOT), str(ROOT / "tests"), str(ROOT / "tests" / "relocalize"), str(ROOT / "bench")]
 os.environ.setdefault("GLOG_minloglevel", "2")  # COLMAP's progress log
 
-from mri3d.db.store import Store  # noqa: E402
 from provenance import provenance, shared_data, write_result  # noqa: E402
 from synthetic.scene import build_scene  # noqa: E402
 from test_relocalize import look, photo_set, read_strecha_camera, rotation_error_deg  # noqa: E402
 
 from mri3d.catalog import project_frame  # noqa: E402
+from mri3d.db.store import Store  # noqa: E402
 from mri3d.errors import GeometryError  # noqa: E402
 from mri3d.ingest.drive import ingest  # noqa: E402
 from mri3d.ingest.manifest import load_manifest  # noqa: E402

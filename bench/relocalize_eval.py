@@ -47,10 +47,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(ROOT), str(ROOT / "tests"), str(ROOT / "tests" / "relocalize")]
 SHARED = ROOT.parent / "shared" / "data"
 
-from mri3d.db.store import Store  # noqa: E402
 from synthetic.scene import build_scene  # noqa: E402
 from test_relocalize import K_SYN, SIZE, look, photo_set, read_strecha_camera, rotation_error_deg  # noqa: E402
 
+from mri3d.db.store import Store  # noqa: E402
 from mri3d.errors import GeometryError  # noqa: E402
 from mri3d.ingest.drive import ingest  # noqa: E402
 from mri3d.ingest.manifest import load_manifest  # noqa: E402

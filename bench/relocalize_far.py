@@ -44,7 +44,6 @@ SHARED = ROOT.parent / "shared" / "data"
 SHARED_KARLSRUHE = SHARED / "karlsruhe_2010_03_09_drive_0023" / "2010_03_09_drive_0023"
 
 from mri3d.db.store import Store  # noqa: E402
-
 from mri3d.errors import GeometryError  # noqa: E402
 from mri3d.ingest.drive import ingest  # noqa: E402
 from mri3d.ingest.manifest import load_manifest  # noqa: E402

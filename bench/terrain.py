@@ -27,9 +27,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(ROOT), str(ROOT / "tests"), str(ROOT / "bench")]
 
-from mri3d.db.store import Store  # noqa: E402
 from provenance import provenance, write_result  # noqa: E402
 
+from mri3d.db.store import Store  # noqa: E402
 from mri3d.ingest.drive import ingest  # noqa: E402
 from mri3d.ingest.kitti import kitti_source  # noqa: E402
 from mri3d.ingest.manifest import load_manifest  # noqa: E402

@@ -5,9 +5,10 @@ methods of ``Store`` and of its ``Transaction`` (``with store.write() as tx``), 
 from __future__ import annotations
 
 import numpy as np
+from sqlite_utils import Database
+
 from mri3d.db.common import DatabaseError
 from mri3d.db.landmarks import images_missing
-from sqlite_utils import Database
 
 _KP = np.dtype("<f4")
 

@@ -12,8 +12,9 @@ Private to ``mri3d.db``: the rest of mri3d calls the methods of ``Store`` and of
 from __future__ import annotations
 
 import numpy as np
-from mri3d.db.common import DatabaseError
 from sqlite_utils import Database
+
+from mri3d.db.common import DatabaseError
 
 _UPPER = np.triu_indices(3)
 

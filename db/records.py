@@ -5,8 +5,9 @@ from __future__ import annotations
 
 import json
 
-from mri3d.db.common import DatabaseError, dumps, now_iso
 from sqlite_utils import Database
+
+from mri3d.db.common import DatabaseError, dumps, now_iso
 
 SQLITE_MAX_INTEGER = 2**63 - 1  # a larger id cannot be bound as an SQLite INTEGER (OverflowError)
 

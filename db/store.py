@@ -25,11 +25,12 @@ from pathlib import Path
 from typing import Iterator
 
 import numpy as np
+from sqlite_utils import Database
+
 from mri3d.db import features, landmarks, records
 from mri3d.db.common import DatabaseError, dumps, now_iso
 from mri3d.db.records import ConflictError
 from mri3d.db.schema import migrations
-from sqlite_utils import Database
 
 __all__ = ["SUFFIXES", "ConflictError", "DatabaseError", "Store", "Transaction", "dumps", "now_iso"]
 

@@ -28,7 +28,6 @@ def absolute(manifest: dict) -> dict:
 def karlsruhe_db(tmp_path_factory):
     """A database holding the 10 bundled Karlsruhe pairs (path)."""
     from mri3d.db.store import Store
-
     from mri3d.ingest.drive import ingest
     from mri3d.ingest.manifest import load_manifest
 

@@ -3,9 +3,10 @@ scipy.optimize.least_squares as the peer, and the refusals the solvers rely on."
 
 import numpy as np
 import pytest
+from scipy.optimize import least_squares
+
 from mri3d.adjustment.errors import DegenerateGeometry
 from mri3d.adjustment.gauss_newton import gauss_newton
-from scipy.optimize import least_squares
 
 TRUTH = np.array([2.5, 0.8, 0.4, 1.3])  # y = a exp(-b x) + c sin(d x)
 X = np.linspace(0.0, 6.0, 80)

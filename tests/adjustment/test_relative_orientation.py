@@ -6,10 +6,10 @@ front. Noise is named and seeded; statistical checks are two-sided.
 
 import numpy as np
 import pytest
-from mri3d.adjustment.errors import DegenerateGeometry, InvalidInput
-from mri3d.adjustment.relative_orientation import relative_orientation, sampson_residuals
 from scipy.spatial.transform import Rotation
 
+from mri3d.adjustment.errors import DegenerateGeometry, InvalidInput
+from mri3d.adjustment.relative_orientation import relative_orientation, sampson_residuals
 from mri3d.quality.relative_orientation import calibration_check, pair_relative_orientation
 
 F_PX = 700.0
@@ -187,8 +187,8 @@ def test_degenerate_and_malformed_input_refused():
 
 def test_relative_orientation_over_http_and_cli(karlsruhe_db):
     from click.testing import CliRunner
-    from mri3d.api.app import create_app
 
+    from mri3d.api.app import create_app
     from mri3d.cli import main
 
     client = create_app({"DB_PATH": str(karlsruhe_db), "TESTING": True}).test_client()

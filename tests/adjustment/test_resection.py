@@ -10,9 +10,10 @@ import cv2
 import gtsam
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
+
 from mri3d.adjustment.errors import DegenerateGeometry, InvalidInput
 from mri3d.adjustment.resection import resect, robust_start
-from scipy.spatial.transform import Rotation
 
 ORIGIN = np.array([1234.5, -5678.9, 251.3])  # ENU metres
 SIGMA_PX = 0.5

@@ -3,9 +3,10 @@
 import cv2
 import numpy as np
 import pytest
-from mri3d.adjustment import so3
 from scipy.linalg import expm
 from scipy.spatial.transform import Rotation
+
+from mri3d.adjustment import so3
 
 
 def random_rotvecs(seed, n=3000):

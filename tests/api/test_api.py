@@ -23,11 +23,11 @@ from urllib.parse import urlencode
 import cv2
 import numpy as np
 import pytest
-from mri3d.api.app import create_app
-from mri3d.db.store import Store
 from pyproj import Geod, Transformer
 
 from mri3d import catalog
+from mri3d.api.app import create_app
+from mri3d.db.store import Store
 from mri3d.ingest.drive import ingest
 from mri3d.ingest.manifest import load_manifest
 

@@ -9,9 +9,9 @@ from urllib.parse import quote, urlencode
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+
 from mri3d.api.app import create_app
 from mri3d.db.store import Store
-
 from mri3d.errors import DatumError, GeometryError, PoseRejected, StorageError
 from mri3d.ingest.drive import ingest
 from mri3d.ingest.manifest import load_manifest

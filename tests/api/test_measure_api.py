@@ -5,8 +5,8 @@ import json
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from mri3d.api.app import create_app
 
+from mri3d.api.app import create_app
 from mri3d.cli import main
 from mri3d.sources.karlsruhe import CAMERA_HEIGHT_ABOVE_ROAD_M
 

@@ -11,8 +11,8 @@ import sqlite3
 
 import numpy as np
 import pytest
-from mri3d.db.store import DatabaseError, Store, Transaction, _Reads
 
+from mri3d.db.store import DatabaseError, Store, Transaction, _Reads
 from mri3d.relocalize.retrieval import VOCABULARY_NAME
 
 PLAIN = (str, int, float, bool, type(None), bytes)

@@ -19,9 +19,9 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 from conftest import GEOID_GRID
-from mri3d.api.app import create_app
 from pyproj import CRS
 
+from mri3d.api.app import create_app
 from mri3d.cli import main
 from mri3d.errors import DatumError
 from mri3d.frames.geodesy import LocalFrame, crs_from_geodetic, geodetic_from_crs

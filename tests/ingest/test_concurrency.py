@@ -16,9 +16,10 @@ import time
 from pathlib import Path
 
 import pytest
-from mri3d.db.schema import migrations
 from sqlite_utils import Database
 from test_crash_safety import check_consistent, karlsruhe_manifest
+
+from mri3d.db.schema import migrations
 
 N_MIGRATIONS = len(migrations.pending(Database(memory=True)))  # every migration applied exactly once
 

@@ -33,8 +33,7 @@ import zlib
 from pathlib import Path
 
 import pytest
-from conftest import FIXTURES, KARLSRUHE_MANIFEST
-from conftest import absolute
+from conftest import FIXTURES, KARLSRUHE_MANIFEST, absolute
 
 INSDATA = FIXTURES / "karlsruhe" / "2010_03_09_drive_0023" / "2010_03_09_drive_0023_Images" / "insdata.txt"
 SUFFIXES = {"image/png": ".png", "image/jpeg": ".jpg", "image/tiff": ".tif"}

@@ -5,10 +5,10 @@ import json
 import numpy as np
 import pytest
 from conftest import FIXTURES, GEOID_GRID, shared
-from mri3d.db.store import Store
 from pyproj import Geod
 
 from mri3d.catalog import pair_json
+from mri3d.db.store import Store
 from mri3d.ingest.drive import ingest
 from mri3d.ingest.manifest import load_manifest
 from mri3d.sources.karlsruhe import manifest_from_sequence, read_calib

@@ -5,9 +5,9 @@ import json
 import numpy as np
 import pytest
 from conftest import FIXTURES, KARLSRUHE_MANIFEST, absolute
-from mri3d.db.store import Store
 
 from mri3d.catalog import image_json
+from mri3d.db.store import Store
 from mri3d.errors import InputError
 from mri3d.frames.geodesy import LocalFrame
 from mri3d.ingest.drive import ingest

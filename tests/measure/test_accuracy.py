@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 from conftest import FIXTURES
-from mri3d.db.store import Store
 
 from mri3d.cli import main
+from mri3d.db.store import Store
 from mri3d.ingest.drive import ingest
 from mri3d.ingest.manifest import load_manifest
 from mri3d.measure.accuracy import accuracy_table, load_checkpoints, write_outputs

@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 from conftest import FIXTURES, GEOID_GRID
-from mri3d.db.store import Store
 from synthetic.kitti_drive import write_synthetic_drive
 
+from mri3d.db.store import Store
 from mri3d.errors import GeometryError, InputError, NotFoundError
 from mri3d.ingest.drive import ingest
 from mri3d.ingest.kitti import kitti_source

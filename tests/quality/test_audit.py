@@ -6,10 +6,10 @@ import json
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from mri3d.api.app import create_app
-from mri3d.db.store import Store
 
+from mri3d.api.app import create_app
 from mri3d.cli import main
+from mri3d.db.store import Store
 from mri3d.errors import NotFoundError
 from mri3d.quality import audit
 from mri3d.quality.audit_report import write_report

@@ -102,10 +102,10 @@ def test_cli_and_http(tmp_path):
 
 def test_resecting_a_stored_image_replaces_its_pose_and_keeps_the_direct_one(tmp_path):
     from conftest import GEOID_GRID
-    from mri3d.db.store import Store
     from synthetic.kitti_drive import write_synthetic_drive
 
     from mri3d.catalog import image_json
+    from mri3d.db.store import Store
     from mri3d.ingest.drive import ingest
     from mri3d.ingest.kitti import kitti_source
     from mri3d.quality.resection import resect_stored_image

@@ -5,9 +5,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+
 from mri3d.adjustment.intersection import intersect, intersect_two_views
 from mri3d.adjustment.resection import pose_covariance_from_points, pose_covariance_from_principal_point, resect
-
 from mri3d.relocalize.landmarks import View, epipolar_distance_px, two_view_landmarks
 from mri3d.vision.features import extract
 from tests.synthetic.scene import build_scene

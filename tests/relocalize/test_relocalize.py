@@ -10,8 +10,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from mri3d.db.store import Store
 
+from mri3d.db.store import Store
 from mri3d.errors import GeometryError, InputError
 from mri3d.ingest.drive import ingest
 from mri3d.ingest.manifest import load_manifest
@@ -183,8 +183,8 @@ def test_relocalise_over_http_and_cli(synthetic, tmp_path):
     import json
 
     from click.testing import CliRunner
-    from mri3d.api.app import create_app
 
+    from mri3d.api.app import create_app
     from mri3d.cli import main
 
     store, T_true, png = synthetic
@@ -289,7 +289,6 @@ def test_stored_pose_error_moves_a_photo_taken_from_the_stored_camera_by_exactly
     at that pose by the same shift and turn, so the propagated stored-pose part equals S (by hand:
     dX_j = dc - [X_j - c]x dtheta, and the resection inverts it exactly for a camera at c)."""
     from mri3d.adjustment.resection import pose_covariance_from_points
-
     from mri3d.measure.rays import load_camera
     from mri3d.relocalize.query import _stored_pose_factor
 

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 from conftest import FIXTURES, GEOID_GRID, KARLSRUHE_MANIFEST
-from mri3d.db.store import Store
 from synthetic.kitti_drive import write_synthetic_drive
 
 from mri3d.cli import main
+from mri3d.db.store import Store
 from mri3d.ingest.drive import ingest
 from mri3d.ingest.kitti import kitti_source
 from mri3d.ingest.manifest import load_manifest
@@ -159,8 +159,9 @@ def test_follow_mode_equals_the_offline_map(karlsruhe, tmp_path):
 def test_migration_adds_the_terrain_table_to_an_old_database(tmp_path):
     import sqlite3
 
-    from mri3d.db.schema import migrations
     from sqlite_utils import Database
+
+    from mri3d.db.schema import migrations
 
     conn = sqlite3.connect(tmp_path / "old.sqlite", isolation_level=None)
     migrations.apply(Database(conn), stop_before="0002_terrain_map")

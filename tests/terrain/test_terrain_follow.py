@@ -21,10 +21,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import KARLSRUHE_MANIFEST
-from mri3d.db.store import Store
-from conftest import absolute
+from conftest import KARLSRUHE_MANIFEST, absolute
 
+from mri3d.db.store import Store
 from mri3d.ingest.drive import ingest
 from mri3d.ingest.manifest import load_manifest
 from mri3d.terrain.maps import TerrainOptions, build_terrain, maps_json, pair_points, select_pairs

@@ -16,8 +16,8 @@ import cv2
 import numpy as np
 import pytest
 from conftest import KARLSRUHE_MANIFEST
-from mri3d.db.store import Store
 
+from mri3d.db.store import Store
 from mri3d.ingest.drive import ingest
 from mri3d.ingest.manifest import load_manifest
 from mri3d.quality import tie_points
