@@ -27,7 +27,7 @@ Fit: the two constants by maximum likelihood on all answers of the fit set, a Ga
 sigma mixed with a uniform blunder component 100 px wide (its weight fitted along, not shipped).
 Report per set: fraction answered, blunder rate (|error| > 3 px) and > 1 px, coverage (fraction with
 |error| <= 1.96 sigma, 95 % expected), RMS(error / sigma) over all and over |error| <= 3 px. "before" is
-the matcher as it was (``git show 26f8836:mri3d/vision/stereo_match.py``: min_score 0.8, max_ambiguity 0.9, no
+the matcher as it was (``git show 26f8836:mri3d/stereo_match.py``: min_score 0.8, max_ambiguity 0.9, no
 second-window or left-right check, sigma = hypot(5.4 sigma_noise, 0.18 px)); "no_shift" the current code without
 the shifted-window (depth-edge) check; "after" the current defaults, with the shipped constants and with the
 constants fitted on each set in turn. The shifted-window threshold ``max_shift_curvature_px`` is chosen on
@@ -77,12 +77,12 @@ SHIFT_SWEEP_PX = (None, 5.0, 4.0, 3.0, 2.5, 2.0)   # max_shift_curvature_px valu
 
 
 def before_matcher():
-    """``match_point`` of mri3d/vision/stereo_match.py as of BEFORE_COMMIT (git show), loaded as its own module."""
+    """``match_point`` of mri3d/stereo_match.py (its path then) as of BEFORE_COMMIT (git show), loaded as its own module."""
     import importlib.util
     import subprocess
     import tempfile
 
-    source = subprocess.run(["git", "show", f"{BEFORE_COMMIT}:mri3d/vision/stereo_match.py"], cwd=ROOT, check=True,
+    source = subprocess.run(["git", "show", f"{BEFORE_COMMIT}:mri3d/stereo_match.py"], cwd=ROOT, check=True,
                             capture_output=True, text=True).stdout
     path = Path(tempfile.mkdtemp(prefix="mri3d-before-")) / "stereo_match_before.py"
     path.write_text(source)
@@ -358,8 +358,8 @@ def main() -> int:
     result = {
         "what": __doc__.split("\n\n")[0],
         "points_per_set": args.points, "seed": args.seed, "karlsruhe_source": kar["source"],
-        "stereo_match_sha256": hashlib.sha256((ROOT / "mri3d" / "stereo_match.py").read_bytes()).hexdigest(),
-        "before": {"matcher": f"mri3d/vision/stereo_match.py at git {BEFORE_COMMIT} (min_score 0.8, max_ambiguity 0.9, "
+        "stereo_match_sha256": hashlib.sha256((ROOT / "mri3d" / "vision" / "stereo_match.py").read_bytes()).hexdigest(),
+        "before": {"matcher": f"mri3d/stereo_match.py at git {BEFORE_COMMIT} (min_score 0.8, max_ambiguity 0.9, "
                               "no second-window or left-right check)", "constants": dict(zip(NAMES, BEFORE_CONSTANTS)),
                    "report": {name: report(r, BEFORE_CONSTANTS) for name, r in runs["before"].items()}},
         "no_shift": {"matcher": "the current mri3d/vision/stereo_match.py with max_shift_curvature_px=None (the second "

@@ -125,7 +125,7 @@ def main() -> int:
     work = Path(tempfile.mkdtemp(prefix="mri3d-bench-measure-"))
     result = {
         "machine": {"cpu_count": os.cpu_count(), "python": platform.python_version(), "platform": platform.platform()},
-        "stereo_match_sha256": hashlib.sha256((ROOT / "mri3d" / "stereo_match.py").read_bytes()).hexdigest(),
+        "stereo_match_sha256": hashlib.sha256((ROOT / "mri3d" / "vision" / "stereo_match.py").read_bytes()).hexdigest(),
         "karlsruhe": karlsruhe(work, args.points),
         "middlebury_checkpoints": middlebury(work, args.checkpoints, [int(s) for s in args.seeds.split(",")]),
     }
