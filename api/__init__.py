@@ -1,5 +1,5 @@
 """The HTTP API (APIFlask), installed as ``mri3d.api``: parse, validate, call a service, serialise.
-No math and no SQL: views call the services of ``mri3d`` (catalog, measure, quality, relocalize,
-terrain) and open storage only through ``mri3d.storage``. Never imports ``mri3d.db`` or
-``mri3d.adjustment``; only the command line's ``serve`` imports it.
+No math and no SQL. May import ``mri3d.catalog``, ``mri3d.measure``, ``mri3d.quality``, ``mri3d.relocalize``,
+``mri3d.terrain``, ``mri3d.storage`` (its only door to storage) and ``mri3d.errors``; never ``mri3d.db`` or
+``mri3d.adjustment``. Only the command line's ``mri3d.cli.serve`` imports it.
 """

@@ -20,17 +20,17 @@ from mri3d.api.measure_schemas import (
     ResectionResult,
 )
 from mri3d.measure import accuracy
-from mri3d.measure import rays as measure
+from mri3d.measure import rays
 from mri3d.quality import resection
 
 bp = APIBlueprint("measure", __name__, url_prefix="/api/v1/measure", tag="measure")
 
 
 
-def point_from(spec: dict) -> measure.PointMeasurement:
+def point_from(spec: dict) -> rays.PointMeasurement:
     if "observations" in spec:
-        return measure.measure_observations(get_store(), spec["observations"], spec.get("sigma_px"))
-    return measure.measure_in_pair(get_store(), spec["pair_id"], spec["left_px"], spec.get("right_px"),
+        return rays.measure_observations(get_store(), spec["observations"], spec.get("sigma_px"))
+    return rays.measure_in_pair(get_store(), spec["pair_id"], spec["left_px"], spec.get("right_px"),
                                    spec.get("sigma_px"))
 
 
@@ -47,7 +47,7 @@ uncertainty, the residuals, the y-parallax, the intersection angle and the
 ranges. A weak or ambiguous match, nearly parallel rays or a point behind a
 camera are refused (422) with the reason.""")
 def measure_point(body):
-    return measure.point_json(point_from(body), body.get("crs"))
+    return rays.point_json(point_from(body), body.get("crs"))
 
 
 @bp.post("/points")
@@ -55,7 +55,7 @@ def measure_point(body):
 @bp.output(PointResult)
 @bp.doc(summary="n-ray intersection of one point in any stored images")
 def measure_points(body):
-    return measure.point_json(point_from(body), body.get("crs"))
+    return rays.point_json(point_from(body), body.get("crs"))
 
 
 @bp.post("/distance")
@@ -67,7 +67,7 @@ one pair share its pose error, which mostly cancels in a short distance
 (`sigma_distance_if_uncorrelated_m` shows what ignoring it would say).""")
 def measure_distance(body):
     a, b = point_from(body["a"]), point_from(body["b"])
-    return {"a": measure.point_json(a), "b": measure.point_json(b), **measure.distance(a, b)}
+    return {"a": rays.point_json(a), "b": rays.point_json(b), **rays.distance(a, b)}
 
 
 @bp.post("/polygon")
@@ -76,7 +76,7 @@ def measure_distance(body):
 @bp.doc(summary="Perimeter and area of a polygon, or length of a polyline, with sigmas")
 def measure_polygon(body):
     points = [point_from(spec) for spec in body["points"]]
-    return {"points": [measure.point_json(p) for p in points], **measure.polygon(points, body["closed"])}
+    return {"points": [rays.point_json(p) for p in points], **rays.polygon(points, body["closed"])}
 
 
 accuracy_bp = APIBlueprint("accuracy", __name__, url_prefix="/api/v1", tag="accuracy")

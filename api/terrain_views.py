@@ -9,7 +9,7 @@ from flask import send_file
 
 from mri3d.api.context import get_store
 from mri3d.errors import NotFoundError, StorageError
-from mri3d.terrain import maps as terrain
+from mri3d.terrain import maps
 
 bp = APIBlueprint("terrain", __name__, url_prefix="/api/v1/terrain", tag="terrain")
 MEDIA = {"ply": "application/octet-stream", "las": "application/vnd.las", "laz": "application/vnd.laszip",
@@ -21,19 +21,19 @@ MEDIA = {"ply": "application/octet-stream", "las": "application/vnd.las", "laz":
 @bp.doc(summary="Terrain maps built", description="Every map `mri3d terrain build` recorded, newest first: "
         "status, format, CRS, points, pairs used and skipped (with reasons), and its files.")
 def list_maps():
-    return {"items": terrain.maps_json(get_store())}
+    return {"items": maps.maps_json(get_store())}
 
 
 @bp.get("/maps/<int:map_id>")
 @bp.doc(summary="One terrain map's status and files", responses={404: "Unknown map"})
 def get_map(map_id: int):
-    return terrain.maps_json(get_store(), map_id)[0]
+    return maps.maps_json(get_store(), map_id)[0]
 
 
 @bp.get("/maps/<int:map_id>/files/<kind>")
 @bp.doc(summary="A terrain map's file (cloud, grid or picture)", responses={404: "Unknown map or file"})
 def get_map_file(map_id: int, kind: str):
-    files = terrain.maps_json(get_store(), map_id)[0]["files"]
+    files = maps.maps_json(get_store(), map_id)[0]["files"]
     if kind not in files:
         raise NotFoundError(f"map {map_id} has no {kind!r} file (it has {sorted(files)})", "kind")
     path = Path(files[kind]["path"])

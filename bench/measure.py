@@ -35,7 +35,7 @@ from mri3d.db.store import Store  # noqa: E402
 from mri3d.errors import GeometryError  # noqa: E402
 from mri3d.ingest.drive import ingest  # noqa: E402
 from mri3d.ingest.manifest import load_manifest  # noqa: E402
-from mri3d.measure import rays as measure  # noqa: E402
+from mri3d.measure import rays  # noqa: E402
 from mri3d.measure.accuracy import accuracy_table, checkpoints_from  # noqa: E402
 from mri3d.sources.middlebury import checkpoints_from_ground_truth, manifest_from_pair  # noqa: E402
 
@@ -64,7 +64,7 @@ def karlsruhe(work: Path, points: int) -> dict:
             uv = [float(rng.uniform(40, 1300)), float(rng.uniform(40, 330))]
             t0 = time.perf_counter()
             try:
-                p = measure.measure_in_pair(store, pair_id, uv)
+                p = rays.measure_in_pair(store, pair_id, uv)
             except GeometryError as exc:
                 reasons[reason_key(exc.reason)] += 1
                 continue
@@ -72,7 +72,7 @@ def karlsruhe(work: Path, points: int) -> dict:
             scores.append(p.extra["match_score"])
             sigmas.append(p.extra["match_sigma_px"])
             t0 = time.perf_counter()
-            measure.measure_in_pair(store, pair_id, uv, p.extra["right_px"], p.extra["sigma_px"])
+            rays.measure_in_pair(store, pair_id, uv, p.extra["right_px"], p.extra["sigma_px"])
             given.append(time.perf_counter() - t0)
         print(f"[bench] pair {pair_id}: {len(matched)} matched, {sum(reasons.values())} refused so far",
               file=sys.stderr)

@@ -55,7 +55,6 @@ sys.path[:0] = [str(ROOT), str(ROOT / "tests"), str(ROOT / "tests" / "relocalize
 os.environ.setdefault("GLOG_minloglevel", "2")  # COLMAP's progress log
 
 from provenance import provenance, shared_data, write_result  # noqa: E402
-from synthetic.scene import build_scene  # noqa: E402
 from test_relocalize import look, photo_set, read_strecha_camera, rotation_error_deg  # noqa: E402
 
 from mri3d.catalog import project_frame  # noqa: E402
@@ -67,6 +66,7 @@ from mri3d.relocalize import retrieval  # noqa: E402
 from mri3d.relocalize.query import QUERY_MAX_FEATURES, QUERY_MAX_SIDE_PX, relocalize  # noqa: E402
 from mri3d.vision.features import MAX_FEATURES as STORED_MAX_FEATURES  # noqa: E402
 from mri3d.vision.features import MAX_SIDE_PX as STORED_MAX_SIDE_PX  # noqa: E402
+from tests.synthetic.scene import build_scene  # noqa: E402
 
 SIZE = (1280, 960)
 K = np.array([[960.0, 0, 639.5], [0, 960.0, 479.5], [0, 0, 1]])

@@ -47,7 +47,6 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(ROOT), str(ROOT / "tests"), str(ROOT / "tests" / "relocalize")]
 SHARED = ROOT.parent / "shared" / "data"
 
-from synthetic.scene import build_scene  # noqa: E402
 from test_relocalize import K_SYN, SIZE, look, photo_set, read_strecha_camera, rotation_error_deg  # noqa: E402
 
 from mri3d.db.store import Store  # noqa: E402
@@ -56,6 +55,7 @@ from mri3d.ingest.drive import ingest  # noqa: E402
 from mri3d.ingest.manifest import load_manifest  # noqa: E402
 from mri3d.measure.rays import load_camera  # noqa: E402
 from mri3d.relocalize.query import OBSERVATION_INFLATION, relocalize  # noqa: E402
+from tests.synthetic.scene import build_scene  # noqa: E402
 
 STRECHA_SIGMA_M, STRECHA_SIGMA_DEG = 1e-3, 1e-3   # assumed accuracy of the Strecha ground-truth cameras
 THRESHOLDS = [(0.25, 2.0), (0.5, 5.0), (5.0, 10.0)]

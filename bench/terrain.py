@@ -67,7 +67,8 @@ def karlsruhe(work: Path) -> dict:
 
 def synthetic(work: Path) -> dict:
     from conftest import GEOID_GRID
-    from synthetic.kitti_drive import write_synthetic_drive
+
+    from tests.synthetic.kitti_drive import write_synthetic_drive
 
     drive = write_synthetic_drive(work / "synth", ROOT / "fixtures" / "kitti" / "2011_09_26", GEOID_GRID.resolve(),
                                   n_frames=4)

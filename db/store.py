@@ -52,7 +52,7 @@ def _set_wal(conn: sqlite3.Connection, timeout_s: float) -> None:
 
 
 def _translating(cls):
-    """Wrap the public methods of ``cls`` so a driver error (sqlite3.DatabaseError and its subclasses) leaves
+    """Wrap the public methods of ``cls`` so a driver error (any sqlite3.Error) leaves
     the interface as :class:`DatabaseError` with the same message: no driver object crosses the seam."""
     for name, fn in list(vars(cls).items()):
         if name.startswith("_") or not callable(fn):
@@ -61,7 +61,7 @@ def _translating(cls):
         def wrapped(*args, __fn=fn, **kwargs):
             try:
                 return __fn(*args, **kwargs)
-            except sqlite3.DatabaseError as exc:
+            except sqlite3.Error as exc:
                 raise DatabaseError(str(exc)) from exc
 
         functools.update_wrapper(wrapped, fn)
@@ -336,8 +336,9 @@ class Store(_Reads):
             self._db.execute("COMMIT")
         except BaseException as exc:
             tx._open = False
-            self._db.rollback()
-            if isinstance(exc, sqlite3.DatabaseError):
+            with contextlib.suppress(sqlite3.Error):  # SQLite may have rolled back on its own (SQLITE_FULL)
+                self._db.rollback()
+            if isinstance(exc, sqlite3.Error):
                 raise DatabaseError(str(exc)) from exc
             raise
 

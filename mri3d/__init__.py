@@ -1,18 +1,19 @@
 """mri3d: a database of georeferenced stereo pairs whose images are measurable, with honest uncertainty.
 
-One import root. Capability packages, each saying in its docstring what it may import:
+One import root. Capability packages, each saying in its docstring what it may import; imports point
+down this list only (``pyproject.toml``'s import-linter contracts hold it, see tests/test_layout.py):
 
-    cli/         the command line (top floor; ``serve`` alone imports the HTTP app)
-    api/         the HTTP API (installed from the top-level folder api/)
-    ingest/      storing a drive            relocalize/  the images as a GPS
-    quality/     resection, relative orientation, audits     terrain/  3D terrain maps
-    measure/     intersection services, accuracy tables
-    vision/      rectification, SIFT, stereo matching        sources/  readers of recordings
-    pose/        cameras, rigs, trajectories, direct georeferencing
-    frames/      geodesy, heights, rotations, time
-    catalog, storage, errors    read services, the door to storage, the one exception tree
-    adjustment/  least squares on numpy arrays (from adjustment/); imports nothing of mri3d
-    db/          storage (from db/); imports nothing of mri3d
-
-Arrows point down this list only; ``pyproject.toml``'s import-linter contract holds them.
+    cli/          the command line (top floor; ``cli.serve`` alone imports the HTTP app)
+    api/          the HTTP API (installed from the top-level folder api/)
+    ingest/       storing a drive (imports relocalize/ for the per-image index)
+    relocalize/   the images as a GPS
+    quality/      resection, relative orientation, tie points, audits;   terrain/  3D terrain maps
+    measure/      intersection services, accuracy tables
+    catalog       read services;   vision/  rectification, SIFT, stereo matching;   sources/  readers
+    pose/         cameras, rigs, trajectories, direct georeferencing
+    frames/       geodesy, heights, rotations, time
+    storage       the HTTP app's door to storage
+    errors        the one exception tree
+    adjustment/   least squares on numpy arrays (from adjustment/); imports nothing of mri3d
+    db/           storage (from db/); imports nothing of mri3d
 """

@@ -8,9 +8,12 @@ then read the installed tree, not the source folders.
 from __future__ import annotations
 
 import json
+import re
+import shutil
 import subprocess
 import sys
 import textwrap
+import tomllib
 from pathlib import Path
 
 import pytest
@@ -46,12 +49,42 @@ CYCLES = textwrap.dedent("""
 """)
 
 
+PACKAGE_IMPORTS = textwrap.dedent("""
+    import json
+    import grimp
+    graph = grimp.build_graph("mri3d")
+    def owner(module):  # mri3d.X for mri3d.X.y
+        return ".".join(module.split(".")[:2])
+    out = {}
+    for m in graph.modules:
+        if m.count(".") >= 1:
+            pkg = owner(m)
+            out.setdefault(pkg, set()).update(owner(i) for i in graph.find_modules_directly_imported_by(m)
+                                              if i.startswith("mri3d.") and owner(i) != pkg)
+    print(json.dumps({k: sorted(v) for k, v in out.items()}))
+""")
+
+
+def declared_imports(docstring: str) -> set[str] | None:
+    """What a package docstring says its package may import (``mri3d.X`` names), or None for "everything"."""
+    if re.search(r"imports\s+nothing\s+of\s+(the\s+rest\s+of\s+)?mri3d", docstring, re.I):
+        return set()
+    found = re.search(r"(May import|imports only)(.*?)(never|\.\s|\.$)", docstring, re.S)
+    if found is None or "every other package" in found.group(2):
+        return None
+    return set(re.findall(r"``(mri3d\.\w+)``", found.group(2)))
+
+
 @pytest.fixture(scope="module")
 def installed(tmp_path_factory) -> Path:
     """The project installed as a user's pip would lay it out (no dependencies), in a temporary folder."""
-    target = tmp_path_factory.mktemp("wheel")
+    source, target = tmp_path_factory.mktemp("source"), tmp_path_factory.mktemp("wheel")
+    for name in ("pyproject.toml", "README.md"):  # a clean copy: setuptools' build/ folder stays out of the tree
+        shutil.copy2(ROOT / name, source / name)
+    for name in ("mri3d", "api", "db", "adjustment"):
+        shutil.copytree(ROOT / name, source / name, ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
     out = subprocess.run([sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--target", str(target),
-                          str(ROOT)], capture_output=True, text=True)
+                          str(source)], capture_output=True, text=True)
     assert out.returncode == 0, out.stderr[-3000:]
     return target
 
@@ -80,6 +113,42 @@ def test_every_package_says_what_it_does_and_may_import(installed):
         assert "import" in text.lower(), f"{init.parent.name}/__init__.py does not say what it may import"
 
 
+def test_each_package_imports_only_what_its_docstring_allows(installed):
+    out = run_in(installed, sys.executable, "-c", PACKAGE_IMPORTS)
+    assert out.returncode == 0, out.stderr[-3000:]
+    actual = json.loads(out.stdout)
+    checked = []
+    for init in sorted((installed / "mri3d").glob("*/__init__.py")):
+        pkg = f"mri3d.{init.parent.name}"
+        allowed = declared_imports(init.read_text())
+        if allowed is None:
+            continue
+        checked.append(pkg)
+        assert set(actual.get(pkg, ())) <= allowed, f"{pkg} imports {sorted(set(actual[pkg]) - allowed)} " \
+                                                    f"that its docstring does not allow"
+    assert len(checked) >= 12  # every package but cli states a list
+
+
+def test_declared_imports_reads_the_docstrings_forms():
+    assert declared_imports("Foo. May import ``mri3d.frames`` and ``mri3d.errors``.") == {"mri3d.frames", "mri3d.errors"}
+    assert declared_imports("x: imports only ``mri3d.errors``.") == {"mri3d.errors"}
+    assert declared_imports("Imports nothing of the rest of mri3d.") == set()
+    assert declared_imports("May import ``mri3d.a``; never ``mri3d.db``") == {"mri3d.a"}
+    assert declared_imports("May import every other package of mri3d.") is None
+
+
+def test_the_circle_finder_finds_a_planted_circle(tmp_path):
+    pkg = tmp_path / "mri3d"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    (pkg / "a.py").write_text("import mri3d.b\n")
+    (pkg / "b.py").write_text("from mri3d import a\n")
+    (pkg / "c.py").write_text("import mri3d.a\n")
+    out = run_in(tmp_path, sys.executable, "-c", CYCLES)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert json.loads(out.stdout)["circles"] == [["mri3d.a", "mri3d.b"]]
+
+
 def test_top_of_mri3d_stays_small():
     tops = sorted(p.name for p in (ROOT / "mri3d").glob("*.py"))
     assert len(tops) <= 8, tops
@@ -92,6 +161,26 @@ def test_the_arrows_of_design_md_hold(installed):
     out = run_in(installed, str(lint), str(ROOT / "pyproject.toml"), "--no-cache")
     assert out.returncode == 0, out.stdout[-4000:] + out.stderr[-2000:]
     assert "BROKEN" not in out.stdout and out.stdout.count("KEPT") >= 5
+
+
+def test_the_contracts_name_every_package(installed):
+    """A new package must not slip past the contracts: the layers hold every package and top module of mri3d,
+    and each forbidden contract lists every one that is not exempt by design."""
+    children = {f"mri3d.{p.parent.name}" for p in (installed / "mri3d").glob("*/__init__.py")}
+    children |= {f"mri3d.{p.stem}" for p in (installed / "mri3d").glob("*.py") if p.stem != "__init__"}
+    cli = {f"mri3d.cli.{p.stem}" for p in (installed / "mri3d" / "cli").glob("*.py")} - {"mri3d.cli.__init__",
+                                                                                       "mri3d.cli.__main__"}
+    contracts = {c["name"]: c for c in tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["importlinter"]
+                 ["contracts"]}
+    layered = {m.strip() for c in contracts.values() if c["type"] == "layers" for layer in c["layers"]
+               for m in layer.split("|")}
+    assert layered == children
+    exempt = {"SQL only in db": {"mri3d.db"},
+              "Storage is reached through the Store (mri3d.db.store) alone, never its SQL modules": {"mri3d.db"}}
+    for name, allowed_out in exempt.items():
+        assert set(contracts[name]["source_modules"]) | allowed_out == children, name
+    serve = contracts["Only mri3d serve (the composition root) imports the HTTP app"]
+    assert set(serve["source_modules"]) | {"mri3d.api", "mri3d.cli", "mri3d.cli.serve"} == children | cli
 
 
 def test_no_import_circles(installed):

@@ -51,12 +51,12 @@ def _pixel(text: str, field: str) -> list[float]:
 @reports_errors
 def measure_point(pair_id, left_px, db_path, right_px, sigma_px, crs, as_json):
     """The point at LEFT_PX (U,V) of pair PAIR_ID, by matching and intersecting."""
-    from mri3d.measure import rays as m
+    from mri3d.measure import rays
 
     with open_store(db_path) as store:
-        point = m.measure_in_pair(store, pair_id, _pixel(left_px, "left_px"),
+        point = rays.measure_in_pair(store, pair_id, _pixel(left_px, "left_px"),
                                   _pixel(right_px, "right_px") if right_px else None, sigma_px)
-        result = m.point_json(point, crs)
+        result = rays.point_json(point, crs)
     echo_json(result) if as_json else _print_point("point", result)
 
 
@@ -69,7 +69,7 @@ def measure_point(pair_id, left_px, db_path, right_px, sigma_px, crs, as_json):
 @reports_errors
 def measure_points(observations, db_path, sigma_px, crs, as_json):
     """n-ray intersection: OBSERVATIONS as IMAGE_ID:U,V (two or more)."""
-    from mri3d.measure import rays as m
+    from mri3d.measure import rays
 
     parsed = []
     for k, text in enumerate(observations):
@@ -78,7 +78,7 @@ def measure_points(observations, db_path, sigma_px, crs, as_json):
             raise InputError("must be IMAGE_ID:U,V", f"observations[{k}]")
         parsed.append({"image_id": int(image_id), "px": _pixel(px, f"observations[{k}].px")})
     with open_store(db_path) as store:
-        result = m.point_json(m.measure_observations(store, parsed, sigma_px), crs)
+        result = rays.point_json(rays.measure_observations(store, parsed, sigma_px), crs)
     echo_json(result) if as_json else _print_point("point", result)
 
 
@@ -91,12 +91,12 @@ def measure_points(observations, db_path, sigma_px, crs, as_json):
 @reports_errors
 def measure_distance(pair_id, a_px, b_px, db_path, as_json):
     """Distance and height difference between two points A_PX, B_PX (U,V) of one pair's left image."""
-    from mri3d.measure import rays as m
+    from mri3d.measure import rays
 
     with open_store(db_path) as store:
-        a = m.measure_in_pair(store, pair_id, _pixel(a_px, "a_px"))
-        b = m.measure_in_pair(store, pair_id, _pixel(b_px, "b_px"))
-        result = {"a": m.point_json(a), "b": m.point_json(b), **m.distance(a, b)}
+        a = rays.measure_in_pair(store, pair_id, _pixel(a_px, "a_px"))
+        b = rays.measure_in_pair(store, pair_id, _pixel(b_px, "b_px"))
+        result = {"a": rays.point_json(a), "b": rays.point_json(b), **rays.distance(a, b)}
     if as_json:
         echo_json(result)
         return
@@ -117,11 +117,11 @@ def measure_distance(pair_id, a_px, b_px, db_path, as_json):
 @reports_errors
 def measure_polygon(pair_id, vertices, db_path, is_open, as_json):
     """Area and perimeter of the polygon through VERTICES (U,V in the left image of PAIR_ID)."""
-    from mri3d.measure import rays as m
+    from mri3d.measure import rays
 
     with open_store(db_path) as store:
-        points = [m.measure_in_pair(store, pair_id, _pixel(v, f"vertices[{k}]")) for k, v in enumerate(vertices)]
-        result = {"points": [m.point_json(p) for p in points], **m.polygon(points, not is_open)}
+        points = [rays.measure_in_pair(store, pair_id, _pixel(v, f"vertices[{k}]")) for k, v in enumerate(vertices)]
+        result = {"points": [rays.point_json(p) for p in points], **rays.polygon(points, not is_open)}
     if as_json:
         echo_json(result)
         return

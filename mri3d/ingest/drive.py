@@ -23,7 +23,7 @@ from mri3d.frames.geodesy import LocalFrame
 from mri3d.pose.camera import Rig
 from mri3d.pose.georeference import CameraPose, camera_pose
 from mri3d.pose.trajectory import Gates, Samples, Trajectory
-from mri3d.relocalize import index as indexing
+from mri3d.relocalize import index
 
 MEDIA_TYPES = {".png": "image/png", ".jpg": "image/jpeg", ".jpeg": "image/jpeg", ".tif": "image/tiff",
                ".tiff": "image/tiff"}
@@ -203,27 +203,27 @@ class Ingestor:
                                                   records_by_camera[rig.left], records_by_camera[rig.right])
                 if created and prepared is not None:
                     pair = tx.get_pair(pair_id)
-                    indexing.write_pair(tx, pair["left_image_id"], pair["right_image_id"],
+                    index.write_pair(tx, pair["left_image_id"], pair["right_image_id"],
                                         prepared[rig.left], prepared[rig.right], prepared["stereo"])
                 return created
             created_any = False
             for name, rec in records_by_camera.items():
                 image_id, created = tx.insert_single_image(self.drive_id, rec)
                 if created and prepared is not None:
-                    indexing.write_single(tx, image_id, prepared[name], self.project_id)
+                    index.write_single(tx, image_id, prepared[name], self.project_id)
                 created_any |= created
             return created_any
 
     def _prepare_features(self, files: dict, poses: dict) -> dict:
         """Features and retrieval vectors of the exposure's images (before the transaction)."""
         cams = self.source.rig.cameras
-        views = {name: (data, indexing.View(cams[name].camera.K, cams[name].camera.dist,
+        views = {name: (data, index.View(cams[name].camera.K, cams[name].camera.dist,
                                             poses[name].T_enu_from_cam, cams[name].camera.size_px))
                  for name, (data, _) in files.items()}
         rig = self.source.rig
         stereo = (rig.left, rig.right) if set(files) == {rig.left, rig.right} else None
         try:
-            return indexing.prepare(views, stereo)
+            return index.prepare(views, stereo)
         except ValueError as exc:
             raise SkipPair("unreadable_image", str(exc)) from exc
 

@@ -22,7 +22,7 @@ from mri3d.catalog import check_id, project_frame
 from mri3d.db.store import Store
 from mri3d.errors import GeometryError, InputError, NotFoundError
 from mri3d.frames.geodesy import geodetic_from_crs
-from mri3d.measure import rays as measure
+from mri3d.measure import rays
 
 
 @dataclass(frozen=True)
@@ -80,12 +80,12 @@ def _project_id(store: Store, spec: dict) -> int:
     return row["project_id"]
 
 
-def _measure(store: Store, spec: dict, k: int) -> measure.PointMeasurement:
+def _measure(store: Store, spec: dict, k: int) -> rays.PointMeasurement:
     if "observations" in spec:
-        return measure.measure_observations(store, spec["observations"], spec.get("sigma_px"))
+        return rays.measure_observations(store, spec["observations"], spec.get("sigma_px"))
     if "pair_id" not in spec or "left_px" not in spec:
         raise InputError("needs pair_id with left_px, or observations", f"points[{k}]")
-    return measure.measure_in_pair(store, spec["pair_id"], spec["left_px"], spec.get("right_px"),
+    return rays.measure_in_pair(store, spec["pair_id"], spec["left_px"], spec.get("right_px"),
                                    spec.get("sigma_px"))
 
 

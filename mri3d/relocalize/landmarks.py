@@ -13,7 +13,7 @@ the pair's own residuals (two rays, one redundant observation per point: the sum
 squared residuals is sigma^2 chi^2(1), whose median is 0.455 sigma^2), never below
 ``SIGMA_FLOOR_PX``. The covariance is the full 3 x 3 of the intersection, so a far point's sigma
 along its ray is the stereo depth sigma Z^2 / (f B) sqrt(2) sigma: with the Karlsruhe rig (f = 645 px,
-B = 0.57 m) and 0.3 px, 1.8 m at 40 m (tests/test_relocalize.py pins it against that formula and
+B = 0.57 m) and 0.3 px, 1.8 m at 40 m (tests/relocalize/test_relocalize.py pins it against that formula and
 against synthetic truth); :mod:`mri3d.relocalize.query` propagates it into the pose. What the residuals do
 not show: they measure the error across the epipolar line only, and for a rectified pair that is the
 y-parallax; an error along the line (the disparity) is assumed to be the same size. The error of the

@@ -43,7 +43,7 @@ assumed 1 mm and 0.001 deg; an error of theirs beyond that is absorbed here): 2.
 mean NEES of 1.8, all five inside the 95 % ellipsoid (factor 1: 4.5, four of five). On synthetic renders
 with 2 grey levels of noise and exact stored poses factor 1 is right (bench/relocalize_far.py's drive,
 seed 2031, 24 photos: mean NEES 3.6, 96 % inside the 95 % ellipsoid), so there 2.1 is conservative
-(tests/test_relocalize.py pins that on fixtures/reloc_synthetic): what the factor stands for is in real
+(tests/relocalize/test_relocalize.py pins that on fixtures/reloc_synthetic): what the factor stands for is in real
 images and not in white noise, the errors of neighbouring keypoints that are correlated (the
 perspective change between views moves SIFT keypoints alike) and do not average out.
 

@@ -35,7 +35,7 @@ Where it helps: *coverage* (a hole-free map, e.g. for a terrain surface or meshi
 of the points. Where it does not: pixel accuracy. On Motorcycle, on the same valid pixels, it
 lowers the fraction within 1 px (0.947 -> ~0.92) and raises the median error (0.18 -> ~0.20 px);
 the holes it fills are right within 2 px only about half the time (numbers in
-``tests/test_dense_stereo.py``). For measurement use ``wls=False``.
+``tests/vision/test_dense_stereo.py``). For measurement use ``wls=False``.
 """
 
 from __future__ import annotations

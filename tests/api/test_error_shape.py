@@ -184,6 +184,22 @@ def test_unopenable_database_is_503(tmp_path):
     assert str(tmp_path) not in body["detail"]
 
 
+def test_a_driver_error_during_a_read_is_503_not_500(db_path, monkeypatch):
+    """A raw SQLite failure in the middle of a request (disk I/O, a lock held past the busy timeout) leaves the
+    Store as DatabaseError and is answered as storage unavailable, without the driver's message."""
+    import sqlite3
+
+    from mri3d.db import records
+
+    def failing_counts(db):
+        raise sqlite3.OperationalError("disk I/O error at /secret/path")
+
+    monkeypatch.setattr(records, "counts", failing_counts)
+    client = create_app({"DB_PATH": str(db_path), "TESTING": True}).test_client()
+    body = assert_problem(client.get("/api/v1/health"), 503)
+    assert body["type"] == "urn:mri3d:problem:storage-unavailable" and "secret" not in body["detail"]
+
+
 def test_too_large_body_is_413(db_path):
     client = raising_app(db_path, MAX_CONTENT_LENGTH=1024).test_client()
     assert client.post("/test/upload", data=b"x" * 100).get_json() == {"size": 100}

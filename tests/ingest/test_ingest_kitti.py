@@ -9,11 +9,11 @@ import pytest
 from click.testing import CliRunner
 from conftest import FIXTURES, GEOID_GRID
 from scipy.spatial.transform import Rotation
-from synthetic.kitti_drive import write_synthetic_drive
 
 from mri3d.catalog import pair_json
 from mri3d.cli import main
 from mri3d.db.store import Store
+from tests.synthetic.kitti_drive import write_synthetic_drive
 
 N_FRAMES = 8
 

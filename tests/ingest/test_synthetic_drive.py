@@ -16,10 +16,7 @@ import pytest
 from pyproj import Transformer
 from scipy.spatial.transform import Rotation
 
-try:
-    from tests.synthetic.kitti_drive import DRIVE_NAME, write_synthetic_drive
-except ImportError:  # pytest's rootdir-less import mode puts tests/ itself on sys.path
-    from synthetic.kitti_drive import DRIVE_NAME, write_synthetic_drive
+from tests.synthetic.kitti_drive import DRIVE_NAME, write_synthetic_drive
 
 REPO = Path(__file__).resolve().parents[2]
 KITTI_FIXTURE = REPO / "fixtures" / "kitti" / "2011_09_26"

@@ -3,13 +3,13 @@
 import numpy as np
 import pytest
 from conftest import FIXTURES, GEOID_GRID
-from synthetic.kitti_drive import write_synthetic_drive
 
 from mri3d.db.store import Store
 from mri3d.errors import GeometryError, InputError, NotFoundError
 from mri3d.ingest.drive import ingest
 from mri3d.ingest.kitti import kitti_source
-from mri3d.measure import rays as measure
+from mri3d.measure import rays
+from tests.synthetic.kitti_drive import write_synthetic_drive
 
 
 @pytest.fixture(scope="module")
@@ -36,9 +36,9 @@ def truth_point(drive, k, uv_left):
 def test_exact_pixels_give_the_true_point(synthetic, uv):
     drive, store = synthetic
     X, uv_right = truth_point(drive, 1, uv)
-    p = measure.measure_in_pair(store, 2, list(uv), list(uv_right))
+    p = rays.measure_in_pair(store, 2, list(uv), list(uv_right))
     np.testing.assert_allclose(p.X_enu, X, atol=1e-6)
-    j = measure.point_json(p)
+    j = rays.point_json(p)
     assert abs(j["y_parallax_px"]) < 1e-6 and np.max(np.abs(j["residuals_px"])) < 1e-6
     assert j["match_score"] is None
 
@@ -51,10 +51,10 @@ def test_matched_points_agree_with_truth_within_their_sigma(synthetic):
         uv = (rng.uniform(200, 1040), rng.uniform(150, 360))
         X, uv_right = truth_point(drive, 0, uv)
         try:
-            p = measure.measure_in_pair(store, 1, list(uv))
+            p = rays.measure_in_pair(store, 1, list(uv))
         except GeometryError:
             continue  # a refused match is allowed; a wrong one is not
-        j = measure.point_json(p)
+        j = rays.point_json(p)
         assert abs(j["right_px"][0] - uv_right[0]) < 1.0  # never a gross mismatch
         err = p.X_enu - X
         normalised.append(err / np.sqrt(np.diag(p.result.cov_image)))
@@ -70,9 +70,9 @@ def test_matched_points_agree_with_truth_within_their_sigma(synthetic):
 def test_pair_pose_correlation_makes_short_distances_precise(synthetic):
     """A rig pose error moves both points of one pair rigidly: it cannot change their distance."""
     drive, store = synthetic
-    a = measure.measure_in_pair(store, 1, [400.0, 300.0], list(truth_point(drive, 0, (400.0, 300.0))[1]), 0.01)
-    b = measure.measure_in_pair(store, 1, [700.0, 310.0], list(truth_point(drive, 0, (700.0, 310.0))[1]), 0.01)
-    d = measure.distance(a, b)
+    a = rays.measure_in_pair(store, 1, [400.0, 300.0], list(truth_point(drive, 0, (400.0, 300.0))[1]), 0.01)
+    b = rays.measure_in_pair(store, 1, [700.0, 310.0], list(truth_point(drive, 0, (700.0, 310.0))[1]), 0.01)
+    d = rays.distance(a, b)
     Xa, Xb = truth_point(drive, 0, (400.0, 300.0))[0], truth_point(drive, 0, (700.0, 310.0))[0]
     assert d["distance_m"] == pytest.approx(np.linalg.norm(Xb - Xa), abs=1e-6)
     assert d["sigma_distance_m"] < 0.2 * d["sigma_distance_if_uncorrelated_m"]
@@ -86,11 +86,11 @@ def test_distance_sigma_matches_monte_carlo_of_the_rig_error(synthetic):
 
     drive, store = synthetic
     uvs = [(400.0, 300.0), (700.0, 310.0)]
-    pts = [measure.measure_in_pair(store, 1, list(uv), list(truth_point(drive, 0, uv)[1]), sigma_px=1e-4)
+    pts = [rays.measure_in_pair(store, 1, list(uv), list(truth_point(drive, 0, uv)[1]), sigma_px=1e-4)
            for uv in uvs]
-    d0 = measure.distance(*pts)
+    d0 = rays.distance(*pts)
     left, right = pts[0].cameras
-    cov = measure.joint_pose_covariance([left, right])
+    cov = rays.joint_pose_covariance([left, right])
     rng = np.random.default_rng(11)
     samples = []
     for _ in range(1500):
@@ -101,7 +101,7 @@ def test_distance_sigma_matches_monte_carlo_of_the_rig_error(synthetic):
             T[:3, :3] = Rotation.from_rotvec(delta[6 * i + 3:6 * i + 6]).as_matrix() @ T[:3, :3]
             T[:3, 3] += delta[6 * i:6 * i + 3]
             cams.append(replace(cam, T_enu_from_cam=T))
-        X = [measure._intersect(cams, np.array([uv, truth_point(drive, 0, uv)[1]]), 1e-4).X for uv in uvs]
+        X = [rays._intersect(cams, np.array([uv, truth_point(drive, 0, uv)[1]]), 1e-4).X for uv in uvs]
         samples.append(np.linalg.norm(X[1] - X[0]))
     scatter = np.std(samples)
     assert scatter == pytest.approx(d0["sigma_distance_m"], rel=0.15)
@@ -114,8 +114,8 @@ def test_polygon_area_of_a_ground_quadrilateral(synthetic):
     for uv in uvs:
         X, uv_right = truth_point(drive, 0, uv)
         truth.append(X)
-        pts.append(measure.measure_in_pair(store, 1, list(uv), list(uv_right)))
-    out = measure.polygon(pts)
+        pts.append(rays.measure_in_pair(store, 1, list(uv), list(uv_right)))
+    out = rays.polygon(pts)
     T = np.array(truth)
     x, y = T[:, 0], T[:, 1]
     area = 0.5 * abs(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
@@ -127,12 +127,12 @@ def test_polygon_area_of_a_ground_quadrilateral(synthetic):
 def test_refusals(synthetic):
     _, store = synthetic
     with pytest.raises(InputError, match="outside"):
-        measure.measure_in_pair(store, 1, [5000.0, 10.0])
+        rays.measure_in_pair(store, 1, [5000.0, 10.0])
     with pytest.raises(InputError, match="left_px"):
-        measure.measure_in_pair(store, 1, [np.nan, 10.0])
+        rays.measure_in_pair(store, 1, [np.nan, 10.0])
     with pytest.raises(NotFoundError):
-        measure.measure_in_pair(store, 99, [10.0, 10.0])
+        rays.measure_in_pair(store, 99, [10.0, 10.0])
     with pytest.raises(GeometryError):
-        measure.measure_in_pair(store, 1, [620.0, 20.0])  # the plain sky: no texture to match
+        rays.measure_in_pair(store, 1, [620.0, 20.0])  # the plain sky: no texture to match
     with pytest.raises(InputError, match="observations"):
-        measure.measure_observations(store, [{"image_id": 1, "px": [10, 10]}])
+        rays.measure_observations(store, [{"image_id": 1, "px": [10, 10]}])

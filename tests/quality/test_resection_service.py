@@ -102,13 +102,13 @@ def test_cli_and_http(tmp_path):
 
 def test_resecting_a_stored_image_replaces_its_pose_and_keeps_the_direct_one(tmp_path):
     from conftest import GEOID_GRID
-    from synthetic.kitti_drive import write_synthetic_drive
 
     from mri3d.catalog import image_json
     from mri3d.db.store import Store
     from mri3d.ingest.drive import ingest
     from mri3d.ingest.kitti import kitti_source
     from mri3d.quality.resection import resect_stored_image
+    from tests.synthetic.kitti_drive import write_synthetic_drive
 
     drive = write_synthetic_drive(tmp_path, FIXTURES / "kitti" / "2011_09_26", GEOID_GRID.resolve(), n_frames=1)
     with Store(tmp_path / "db.sqlite") as store:

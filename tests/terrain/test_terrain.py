@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 from conftest import FIXTURES, GEOID_GRID, KARLSRUHE_MANIFEST
-from synthetic.kitti_drive import write_synthetic_drive
 
 from mri3d.cli import main
 from mri3d.db.store import Store
@@ -16,6 +15,7 @@ from mri3d.ingest.manifest import load_manifest
 from mri3d.sources.karlsruhe import CAMERA_HEIGHT_ABOVE_ROAD_M
 from mri3d.terrain.maps import T_ground_from_cam, TerrainOptions, ValidityBox, build_terrain
 from mri3d.terrain.writers import read_ply
+from tests.synthetic.kitti_drive import write_synthetic_drive
 
 
 def plane_distance(points, surfaces):
