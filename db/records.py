@@ -129,6 +129,16 @@ def pose_history(db: Database, image_id: int) -> list[dict]:
                          [image_id]))
 
 
+def direct_pose(db: Database, image_id: int) -> dict | None:
+    """The image's first 'direct' pose (id, T_enu_from_cam, covariance decoded, created_at, note), or None."""
+    rows = list(db.query("SELECT id, T_enu_from_cam, covariance, created_at, note FROM pose WHERE image_id = ? "
+                         "AND source = 'direct' ORDER BY id LIMIT 1", [image_id]))
+    if not rows:
+        return None
+    return dict(rows[0], T_enu_from_cam=json.loads(rows[0]["T_enu_from_cam"]),
+                covariance=json.loads(rows[0]["covariance"]))
+
+
 def resection_poses(db: Database, drive_id: int) -> list[dict]:
     """Resection poses recorded for the drive's images (image id, note, created_at, whether current)."""
     return list(db.query("SELECT pose.image_id, pose.id AS pose_id, pose.note, pose.created_at, "
@@ -154,6 +164,37 @@ def terrain_maps(db: Database, map_id: int | None = None) -> list[dict]:
 def insert_ingest_run(db: Database, drive_id: int, started_at: str, stored: int, skipped: int, report: dict) -> int:
     return db["ingest_run"].insert({"drive_id": drive_id, "started_at": started_at, "finished_at": now_iso(),
                                     "stored": stored, "skipped": skipped, "report": dumps(report)}).last_pk
+
+
+def insert_adjustment_run(db: Database, drive_id: int, rig_id: int, options: dict, report: dict, applied: bool,
+                          mount: dict | None) -> int:
+    row = {"drive_id": drive_id, "rig_id": rig_id, "created_at": now_iso(), "options": dumps(options),
+           "report": dumps(report), "applied": int(bool(applied))}
+    if mount is not None:
+        row.update({k: dumps(mount[k]) for k in ("delta_lever_arm_m", "delta_boresight_rad", "T_imu_from_left")})
+        row["mount_covariance"] = dumps(mount["covariance"])
+        row["mount_determined"] = dumps([bool(v) for v in mount["determined"]])
+    return db["adjustment_run"].insert(row).last_pk
+
+
+_RUN_JSON = ("options", "report", "delta_lever_arm_m", "delta_boresight_rad", "T_imu_from_left", "mount_covariance",
+             "mount_determined")
+
+
+def _run(row: dict) -> dict:
+    out = {k: (json.loads(v) if k in _RUN_JSON and v is not None else v) for k, v in row.items()}
+    out["applied"] = bool(out["applied"])
+    return out
+
+
+def adjustment_runs(db: Database, drive_id: int) -> list[dict]:
+    """The drive's adjustment runs in id order, JSON columns decoded."""
+    return [_run(r) for r in db["adjustment_run"].rows_where("drive_id = ?", [drive_id], order_by="id")]
+
+
+def latest_adjustment(db: Database, drive_id: int) -> dict | None:
+    rows = list(db["adjustment_run"].rows_where("drive_id = ?", [drive_id], order_by="id DESC", limit=1))
+    return _run(rows[0]) if rows else None
 
 
 # ---- reads ------------------------------------------------------------------------

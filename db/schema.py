@@ -125,3 +125,26 @@ def m0004_landmarks_retrieval(db: Database) -> None:
         pk="image_id", not_null={"vocabulary", "dim", "vector"},
         foreign_keys=[("image_id", "image", "id")], strict=True,
     )
+
+
+@migrations(name="0005_adjustment")
+def m0005_adjustment(db: Database) -> None:
+    """Integrated sensor orientation: poses may come from a drive's bundle adjustment ('adjusted'), and
+    each adjustment run is recorded with its options, report and the mount correction it estimated
+    (IMU axes: lever arm m, boresight rad, 6x6 covariance of both, determined flags), linked to the rig."""
+    db.execute("DROP TRIGGER IF EXISTS pose_checks_source")
+    db.execute(
+        "CREATE TRIGGER pose_checks_source BEFORE INSERT ON pose WHEN NEW.source NOT IN "
+        "('direct', 'resection', 'imported', 'adjusted') BEGIN SELECT RAISE(ABORT, 'pose.source must be direct, "
+        "resection, imported or adjusted'); END"
+    )
+    db["adjustment_run"].create(
+        {"id": int, "drive_id": int, "rig_id": int, "created_at": str, "options": str, "report": str,
+         "applied": int, "delta_lever_arm_m": str, "delta_boresight_rad": str, "T_imu_from_left": str,
+         "mount_covariance": str, "mount_determined": str},
+        pk="id", not_null={"drive_id", "rig_id", "created_at", "options", "report", "applied"},
+        foreign_keys=[("drive_id", "drive", "id"), ("rig_id", "rig", "id")], strict=True,
+    )
+    db["adjustment_run"].create_index(["drive_id"])
+    db.execute("CREATE TRIGGER adjustment_run_checks_applied BEFORE INSERT ON adjustment_run WHEN NEW.applied "
+               "NOT IN (0, 1) BEGIN SELECT RAISE(ABORT, 'adjustment_run.applied must be 0 or 1'); END")

@@ -123,6 +123,17 @@ class _Reads:
         """The drive's ingest runs in id order (started_at, finished_at, stored, skipped; ``report`` decoded)."""
         return records.ingest_runs(self._db, drive_id)
 
+    def adjustment_runs(self, drive_id: int) -> list[dict]:
+        """The drive's adjustment runs in id order: id, drive_id, rig_id, created_at, options, report (decoded
+        dicts), applied (bool) and the mount correction estimated (IMU axes; None when not estimated):
+        delta_lever_arm_m (3,), delta_boresight_rad (3,), T_imu_from_left (4x4, corrected), mount_covariance
+        (6x6, lever arm then boresight, m^2 and rad^2), mount_determined (6 bools)."""
+        return records.adjustment_runs(self._db, drive_id)
+
+    def latest_adjustment(self, drive_id: int) -> dict | None:
+        """The drive's newest adjustment run (as :meth:`adjustment_runs`), or None."""
+        return records.latest_adjustment(self._db, drive_id)
+
     def stored_at(self, kind: str, drive_id: int, t_s: float) -> int | None:
         """Id of the drive's pair (``kind`` "pair") or image ("image") at exactly ``t_s`` (s), or None."""
         return records.stored_at(self._db, kind, drive_id, t_s)
@@ -155,6 +166,11 @@ class _Reads:
     def pose_history(self, image_id: int) -> list[dict]:
         """Every pose the image has had, oldest first: id, source, created_at, note, current (0/1)."""
         return records.pose_history(self._db, image_id)
+
+    def direct_pose(self, image_id: int) -> dict | None:
+        """The image's first 'direct' (GNSS/INS) pose, current or not: id, T_enu_from_cam (4x4 list, ENU m),
+        covariance (6x6 list), created_at, note; None when it has none (what an adjustment starts from)."""
+        return records.direct_pose(self._db, image_id)
 
     def resection_poses(self, drive_id: int) -> list[dict]:
         """Resection poses of the drive's images: image_id, pose_id, note, created_at, current (0/1)."""
@@ -255,6 +271,14 @@ class Transaction(_Reads):
         """Record one ingest run (started_at ISO 8601 UTC; finished now); its id."""
         return records.insert_ingest_run(self._db, drive_id, started_at, stored, skipped, report)
 
+    def insert_adjustment_run(self, drive_id: int, rig_id: int, options: dict, report: dict, applied: bool,
+                              mount: dict | None = None) -> int:
+        """Record one adjustment run of a drive (options and report as JSON-able dicts, whether its poses were
+        applied) with the mount correction it estimated, or None: a dict of delta_lever_arm_m (3,) m and
+        delta_boresight_rad (3,) rad along IMU axes, T_imu_from_left (4x4, corrected), covariance (6x6) and
+        determined (6 bools); its id."""
+        return records.insert_adjustment_run(self._db, drive_id, rig_id, options, report, applied, mount)
+
     def put_features(self, image_id: int, kp: np.ndarray, desc: np.ndarray, max_side_px: int = 0) -> None:
         """Store (replace) an image's features: keypoints (N, 2) full-resolution pixels, descriptors (N, 128)."""
         features.put_features(self._db, image_id, kp, desc, max_side_px)
@@ -277,14 +301,15 @@ class Store(_Reads):
 
     - lifecycle: ``Store(path, busy_timeout_s, create)``, ``close()``, context manager, ``path``;
     - catalogue reads: ``counts``, ``get_project``, ``camera_rig_id``, ``find_drive``, ``drive_names``,
-      ``drive_project_id``, ``pair_count``, ``sample_times``, ``ingest_runs``, ``stored_at``;
+      ``drive_project_id``, ``pair_count``, ``sample_times``, ``ingest_runs``, ``stored_at``,
+      ``adjustment_runs``, ``latest_adjustment``;
     - image/pair/pose reads: ``get_image``, ``get_pair``, ``pair_of_image``, ``pair_ids``, ``image_ids``
-      (spatial box filter), ``pose_history``, ``resection_poses``, ``terrain_maps``;
+      (spatial box filter), ``pose_history``, ``direct_pose``, ``resection_poses``, ``terrain_maps``;
     - feature/landmark/retrieval reads: ``get_features``, ``images_with_features_among``,
       ``images_missing``, ``get_landmarks``, ``retrieval_vectors``, ``retrieval_generation``;
     - writes: only through ``with store.write() as tx:`` -- a :class:`Transaction` with ``ensure_project``,
       ``ensure_rig``, ``ensure_drive``, ``insert_samples``, ``insert_pair``, ``insert_single_image``,
-      ``set_current_pose``, ``insert_terrain_map``, ``insert_ingest_run``, ``put_features``,
+      ``set_current_pose``, ``insert_terrain_map``, ``insert_ingest_run``, ``insert_adjustment_run``, ``put_features``,
       ``put_landmarks``, ``put_vector`` and all the reads; all of it commits or none of it;
     - image files: ``images_dir``, ``blob_path(sha256, suffix)``, ``put_file(data, suffix)``.
     """

@@ -73,12 +73,15 @@ def test_every_read_returns_plain_types(store):
         "sample_times": store.sample_times(drive["id"]),
         "ingest_runs": store.ingest_runs(drive["id"]),
         "stored_at": store.stored_at("pair", drive["id"], pair["t_s"]),
+        "adjustment_runs": store.adjustment_runs(drive["id"]),
+        "latest_adjustment": store.latest_adjustment(drive["id"]),
         "get_image": image,
         "get_pair": pair,
         "pair_of_image": store.pair_of_image(right),
         "pair_ids": store.pair_ids(drive["id"], box),
         "image_ids": store.image_ids(None, box),
         "pose_history": store.pose_history(left),
+        "direct_pose": store.direct_pose(left),
         "resection_poses": store.resection_poses(drive["id"]),
         "terrain_maps": store.terrain_maps(),
         "get_features": store.get_features(left),
@@ -96,6 +99,8 @@ def test_every_read_returns_plain_types(store):
     assert calls["counts"]["pair"] == 10 and calls["counts"]["image"] == 20
     assert calls["pair_count"] == 10 and calls["drive_project_id"] == drive["project_id"]
     assert calls["find_drive"] == drive and calls["drive_names"] == [drive["name"]]
+    assert calls["adjustment_runs"] == [] and calls["latest_adjustment"] is None
+    assert calls["direct_pose"]["T_enu_from_cam"] == image["T_enu_from_cam"] and store.direct_pose(10**6) is None
     assert calls["stored_at"] == 1 and store.stored_at("image", drive["id"], -1.0) is None
     assert calls["pair_of_image"] == {"id": 1, "left_image_id": left, "right_image_id": right}
     assert 1 in [r["id"] for r in calls["pair_ids"]] and left in [r["id"] for r in calls["image_ids"]]
