@@ -1,4 +1,5 @@
-"""Quality audit routes (``/api/v1/audit/...``): y-parallax, DOP and pose sigmas of pairs and drives.
+"""Quality audit routes (``/api/v1/audit/...``): y-parallax, DOP and pose sigmas of pairs and drives, and the
+drive's latest adjustment.
 
 The drive audit is computed on request (SIFT on every pair: about half a second
 a pair) and answered as JSON; ``mri3d audit`` writes the same as a report.
@@ -11,6 +12,7 @@ from apiflask.fields import Float, Integer
 from apiflask.validators import Range
 from marshmallow import RAISE
 
+from mri3d.adjust.service import adjustment_summary
 from mri3d.api.context import get_store
 from mri3d.quality import audit
 
@@ -63,8 +65,19 @@ def relative_orientation(pair_id: int):
 The pair audit of every pair of the drive (name or id) along the track, a
 summary (y-parallax medians and maxima, a histogram of every tie point's
 y-parallax, median PDOP by range), the pairs failing the thresholds with the
-reasons, and the drive's ingest runs with the pairs skipped at ingest by
-reason.""")
+reasons, the drive's ingest runs with the pairs skipped at ingest by
+reason, and `adjustment`: the drive's latest adjustment run (`mri3d adjust`),
+null when it has none -- `run_id`, `created_at`, `applied`, `options`
+(calibrate, gcp_file, check_names, window) and `report`: exposures,
+observations, image residuals before/after (pixels: count, rms, median,
+max), y-parallax before/after (v residual left minus right of one landmark
+in one exposure, pixels), pose corrections (position m, rotation deg),
+the navigation bias (ENU m and deg) and mount correction (IMU axes: lever
+arm m, boresight deg) with sigmas and `determined` flags, control and check
+point residuals (ENU m), iterations, sigma0, factor counts, timings.""")
 def audit_drive(drive: str, query):
     thresholds = audit.Thresholds(query["max_rms_px"], query["min_tie_points"], query["max_sigma_h_m"])
-    return audit.audit_drive(get_store(), drive, thresholds, sigma_px=query["sigma_px"])
+    store = get_store()
+    result = audit.audit_drive(store, drive, thresholds, sigma_px=query["sigma_px"])
+    result["adjustment"] = adjustment_summary(store, result["drive"]["id"])
+    return result

@@ -19,8 +19,7 @@ from mri3d.api.measure_schemas import (
     ResectionRequest,
     ResectionResult,
 )
-from mri3d.measure import accuracy
-from mri3d.measure import rays
+from mri3d.measure import accuracy, rays
 from mri3d.quality import resection
 
 bp = APIBlueprint("measure", __name__, url_prefix="/api/v1/measure", tag="measure")

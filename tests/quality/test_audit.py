@@ -114,6 +114,7 @@ def test_api(karlsruhe_db):
     r = client.get(f"/api/v1/audit/drives/{DRIVE}?max_rms_px=0.1")
     assert r.status_code == 200
     assert r.get_json()["summary"]["pairs"] == 10 and r.get_json()["summary"]["failing"] == 10
+    assert r.get_json()["adjustment"] is None  # no adjustment run yet (mri3d adjust)
 
 
 def test_cli_writes_the_report(karlsruhe_db, tmp_path):
