@@ -290,6 +290,17 @@ def camera_rig_id(db: Database, camera_id: int) -> int | None:
     return rows[0]["rig_id"] if rows else None
 
 
+def get_camera(db: Database, camera_id: int) -> dict | None:
+    """The camera row (rig_id, name, size, K, dist, rectified, T_imu_from_cam and the mount sigmas), decoded."""
+    rows = list(db["camera"].rows_where("id = ?", [camera_id]))
+    if not rows:
+        return None
+    row = _decode(rows[0])
+    for k in ("sigma_lever_arm_m", "sigma_boresight_rad"):
+        row[k] = json.loads(row[k]) if row[k] is not None else None
+    return row
+
+
 def drive_names(db: Database) -> list[str]:
     """Names of the stored drives, in id order."""
     return [r["name"] for r in db["drive"].rows_where(order_by="id")]

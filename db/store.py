@@ -103,6 +103,11 @@ class _Reads:
         """The id of the rig a stored camera belongs to, or None."""
         return records.camera_rig_id(self._db, camera_id)
 
+    def get_camera(self, camera_id: int) -> dict | None:
+        """Camera row: rig_id, name, width_px, height_px, K (3x3), dist, rectified, T_imu_from_cam (4x4, m),
+        sigma_lever_arm_m (3,) m and sigma_boresight_rad (3,) rad along the IMU axes; or None."""
+        return records.get_camera(self._db, camera_id)
+
     def drive_names(self) -> list[str]:
         """Names of all stored drives, in id order."""
         return records.drive_names(self._db)

@@ -66,6 +66,7 @@ def test_every_read_returns_plain_types(store):
         "counts": store.counts(),
         "get_project": store.get_project(drive["project_id"]),
         "camera_rig_id": store.camera_rig_id(image["camera_id"]),
+        "get_camera": store.get_camera(image["camera_id"]),
         "find_drive": store.find_drive(str(drive["id"])),
         "drive_names": store.drive_names(),
         "drive_project_id": store.drive_project_id(drive["id"]),
@@ -100,6 +101,8 @@ def test_every_read_returns_plain_types(store):
     assert calls["pair_count"] == 10 and calls["drive_project_id"] == drive["project_id"]
     assert calls["find_drive"] == drive and calls["drive_names"] == [drive["name"]]
     assert calls["adjustment_runs"] == [] and calls["latest_adjustment"] is None
+    assert calls["get_camera"]["T_imu_from_cam"] == image["T_imu_from_cam"] and store.get_camera(10**6) is None
+    assert len(calls["get_camera"]["sigma_lever_arm_m"]) == 3 and len(calls["get_camera"]["sigma_boresight_rad"]) == 3
     assert calls["direct_pose"]["T_enu_from_cam"] == image["T_enu_from_cam"] and store.direct_pose(10**6) is None
     assert calls["stored_at"] == 1 and store.stored_at("image", drive["id"], -1.0) is None
     assert calls["pair_of_image"] == {"id": 1, "left_image_id": left, "right_image_id": right}
