@@ -28,6 +28,7 @@ from tie_points import DRIVE, ingest_shared40  # noqa: E402
 
 from mri3d.adjust.problem import build_problem  # noqa: E402
 from mri3d.adjustment.bundle import MOUNT_COMPONENTS, BundleOptions, adjust_drive  # noqa: E402
+from mri3d.adjustment.intersection import intersect_two_views  # noqa: E402
 from mri3d.db.store import Store  # noqa: E402
 
 OPTIONS = BundleOptions(relative_error_tol=1e-5, max_iterations=300, landmark_covariances=False)
@@ -35,6 +36,31 @@ OPTIONS = BundleOptions(relative_error_tol=1e-5, max_iterations=300, landmark_co
 
 def _rms(r) -> float:
     return float(np.sqrt(np.mean(np.sum(np.asarray(r) ** 2, axis=1))))
+
+
+def cross_epoch_disagreement(P, T_left, T_right, gap: int = 3) -> dict:
+    """The same tie point intersected from exposure k's stereo pair alone and from exposure k+gap's alone:
+    the distance between the two points (m), as the issue measured it (points 7-10 m from pair k's left
+    camera), and over all ranges. ``T_left``, ``T_right`` (N, 4, 4) the poses to use."""
+    obs = P.observations
+    where = {(int(e), int(c), int(j)): i for i, (e, c, j) in enumerate(zip(obs.exposure, obs.camera, obs.landmark))}
+    d_all, rng_all = [], []
+    for k in range(P.navigation.n_exposures - gap):
+        lms = [j for (e, c, j) in where if e == k and c == 0 and (k, 1, j) in where and (k + gap, 0, j) in where
+               and (k + gap, 1, j) in where]
+        if not lms:
+            continue
+        def uv(e, c):
+            return obs.uv_px[[where[(e, c, j)] for j in lms]]
+        Xa = intersect_two_views(P.rig.K_left, T_left[k], uv(k, 0), P.rig.K_right, T_right[k], uv(k, 1))[0]
+        Xb = intersect_two_views(P.rig.K_left, T_left[k + gap], uv(k + gap, 0), P.rig.K_right, T_right[k + gap],
+                                 uv(k + gap, 1))[0]
+        d_all += np.linalg.norm(Xa - Xb, axis=1).tolist()
+        rng_all += np.linalg.norm(Xa - T_left[k][:3, 3], axis=1).tolist()
+    d, rng = np.array(d_all), np.array(rng_all)
+    near = (rng >= 7) & (rng <= 10)
+    return {"gap_exposures": gap, "points": int(len(d)), "median_m": float(np.median(d)) if len(d) else None,
+            "points_7_10_m": int(near.sum()), "median_7_10_m": float(np.median(d[near])) if near.any() else None}
 
 
 def run_case(P, name, bias, mount) -> dict:
@@ -48,6 +74,9 @@ def run_case(P, name, bias, mount) -> dict:
            "pose_shift_m": np.linalg.norm(r.T_enu_from_left[:, :3, 3] - P.navigation.G_enu_from_left[:, :3, 3],
                                           axis=1).round(3).tolist(),
            "determined": list(r.determined), "undetermined": list(r.undetermined)}
+    G = P.navigation.G_enu_from_left
+    out["cross_epoch_before"] = cross_epoch_disagreement(P, G, G @ P.rig.T_left_from_right)
+    out["cross_epoch_after"] = cross_epoch_disagreement(P, r.T_enu_from_left, r.T_enu_from_right)
     if r.mount is not None:
         sig = np.sqrt(np.diag(r.mount.covariance))
         out["mount"] = {"components": list(MOUNT_COMPONENTS),
@@ -91,7 +120,8 @@ def main() -> None:
                                   ("bias and mount", P.bias_prior, P.mount_prior)):
             cases.append(run_case(P, name, bias, mount))
             print(cases[-1]["case"], cases[-1]["seconds"], "s", cases[-1]["rms_before_px"], "->",
-                  cases[-1]["rms_after_px"], cases[-1].get("mount", {}).get("delta_boresight_deg"), flush=True)
+                  cases[-1]["rms_after_px"], cases[-1].get("mount", {}).get("delta_boresight_deg"),
+                  "cross-epoch", cases[-1]["cross_epoch_before"], "->", cases[-1]["cross_epoch_after"], flush=True)
     write_result(args.out, {"benchmark": "adjust_karlsruhe", **provenance(), "window": args.window,
                             "build_problem_s": round(t_build, 2), "statistics": P.statistics,
                             "options": {"huber_k": OPTIONS.huber_k, "relative_error_tol": OPTIONS.relative_error_tol},
