@@ -155,27 +155,17 @@ class _Image:
     basename: str
 
 
-def _direct_pose(store, image_id: int, row: dict) -> tuple[np.ndarray, np.ndarray]:
-    """The image's direct pose and covariance: ``store.direct_pose`` when the Store has it, else the
-    current pose when it is the direct one."""
-    reader = getattr(store, "direct_pose", None)
-    if reader is not None:
-        pose = reader(image_id)
-        if pose is None:
-            raise GeometryError(f"image {image_id} has no direct (GNSS/INS) pose to adjust", "drive")
-        return np.array(pose["T_enu_from_cam"], float), np.array(pose["covariance"], float)
-    if row.get("pose_source") != "direct":
-        raise GeometryError(f"image {image_id}'s current pose is '{row.get('pose_source')}', not its direct "
-                            "(GNSS/INS) pose, and this store cannot read the direct one", "drive")
-    return np.array(row["T_enu_from_cam"], float), np.array(row["pose_covariance"], float)
+def _direct_pose(store, image_id: int) -> tuple[np.ndarray, np.ndarray]:
+    """The image's direct (GNSS/INS) pose and covariance, whatever its current pose is."""
+    pose = store.direct_pose(image_id)
+    if pose is None:
+        raise GeometryError(f"image {image_id} has no direct (GNSS/INS) pose to adjust", "drive")
+    return np.array(pose["T_enu_from_cam"], float), np.array(pose["covariance"], float)
 
 
 def _mount_sigmas(store, camera_id: int) -> tuple[np.ndarray, np.ndarray] | None:
-    """(sigma_lever_arm_m, sigma_boresight_rad) of a stored camera when the Store can read them."""
-    reader = getattr(store, "get_camera", None)
-    if reader is None:
-        return None
-    cam = reader(camera_id)
+    """(sigma_lever_arm_m, sigma_boresight_rad) of a stored camera, or None when it has none."""
+    cam = store.get_camera(camera_id)
     if cam is None or cam.get("sigma_lever_arm_m") is None:
         return None
     return np.array(cam["sigma_lever_arm_m"], float), np.array(cam["sigma_boresight_rad"], float)
@@ -185,7 +175,7 @@ def _image(store, image_id: int) -> _Image:
     row = store.get_image(image_id)
     if row is None:
         raise NotFoundError(f"no image with id {image_id}", "image_id")
-    T, cov = _direct_pose(store, image_id, row)
+    T, cov = _direct_pose(store, image_id)
     return _Image(int(row["id"]), int(row["camera_id"]), np.array(row["K"], float), np.array(row["dist"], float),
                   (int(row["width_px"]), int(row["height_px"])), np.array(row["T_imu_from_cam"], float), T, cov,
                   Path(str(row.get("source_path") or "")).name)
@@ -354,7 +344,7 @@ def build_problem(store, drive: str, *, window: int = 3, gcp_file: str | None = 
     mount_source = "stored camera"
     if sigmas is None:
         sigmas = (np.full(3, 0.05), np.full(3, np.radians(0.5)))
-        mount_source = "default 0.05 m / 0.5 deg (the store gives no camera sigmas)"
+        mount_source = "default 0.05 m / 0.5 deg (the camera has no stored sigmas)"
     white, sigma_bias, _ = split_navigation_covariance(G, cov_direct, T_imu_from_left, *sigmas, bias_share)
     try:
         navigation = Navigation(G, white, T_imu_from_left)

@@ -236,8 +236,7 @@ def _report(row, problem, result, calibrate, options) -> dict:
     shift = X[:, :3, 3] - G[:, :3, 3]
     rot = _rotation_deg(X[:, :3, :3], G[:, :3, :3])
     sigma_after = np.sqrt(np.clip(np.einsum("nii->ni", result.covariance), 0.0, None))
-    direct = getattr(problem, "direct_covariance", None)
-    direct = problem.navigation.covariance if direct is None else direct
+    direct = problem.navigation.covariance if problem.direct_covariance is None else problem.direct_covariance
     sigma_before = np.sqrt(np.clip(np.einsum("nii->ni", direct), 0.0, None))
     exposures = [{"pair_id": int(problem.pair_ids[i]), "left_image_id": int(problem.image_ids[i, 0]),
                   "right_image_id": int(problem.image_ids[i, 1]), "shift_enu_m": shift[i],
