@@ -38,10 +38,10 @@ def _rms(r) -> float:
     return float(np.sqrt(np.mean(np.sum(np.asarray(r) ** 2, axis=1))))
 
 
-def cross_epoch_disagreement(P, T_left, T_right, gap: int = 3) -> dict:
+def cross_epoch_disagreement(P, T_enu_from_left, T_enu_from_right, gap: int = 3) -> dict:
     """The same tie point intersected from exposure k's stereo pair alone and from exposure k+gap's alone:
     the distance between the two points (m), as the issue measured it (points 7-10 m from pair k's left
-    camera), and over all ranges. ``T_left``, ``T_right`` (N, 4, 4) the poses to use."""
+    camera), and over all ranges. ``T_enu_from_left``, ``T_enu_from_right`` (N, 4, 4): the poses to use (m)."""
     obs = P.observations
     where = {(int(e), int(c), int(j)): i for i, (e, c, j) in enumerate(zip(obs.exposure, obs.camera, obs.landmark))}
     d_all, rng_all = [], []
@@ -52,11 +52,13 @@ def cross_epoch_disagreement(P, T_left, T_right, gap: int = 3) -> dict:
             continue
         def uv(e, c):
             return obs.uv_px[[where[(e, c, j)] for j in lms]]
-        Xa = intersect_two_views(P.rig.K_left, T_left[k], uv(k, 0), P.rig.K_right, T_right[k], uv(k, 1))[0]
-        Xb = intersect_two_views(P.rig.K_left, T_left[k + gap], uv(k + gap, 0), P.rig.K_right, T_right[k + gap],
+        Xa = intersect_two_views(P.rig.K_left, T_enu_from_left[k], uv(k, 0), P.rig.K_right, T_enu_from_right[k],
+                                 uv(k, 1))[0]
+        Xb = intersect_two_views(P.rig.K_left, T_enu_from_left[k + gap], uv(k + gap, 0), P.rig.K_right,
+                                 T_enu_from_right[k + gap],
                                  uv(k + gap, 1))[0]
         d_all += np.linalg.norm(Xa - Xb, axis=1).tolist()
-        rng_all += np.linalg.norm(Xa - T_left[k][:3, 3], axis=1).tolist()
+        rng_all += np.linalg.norm(Xa - T_enu_from_left[k][:3, 3], axis=1).tolist()
     d, rng = np.array(d_all), np.array(rng_all)
     near = (rng >= 7) & (rng <= 10)
     return {"gap_exposures": gap, "points": int(len(d)), "median_m": float(np.median(d)) if len(d) else None,

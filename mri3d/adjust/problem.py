@@ -353,9 +353,9 @@ def build_problem(store, drive: str, *, window: int = 3, gcp_file: str | None = 
         mount_prior = MountPrior(np.maximum(sigmas[0], 1e-6), np.maximum(sigmas[1], 1e-9))
     except InvalidInput as exc:
         raise InputError(exc.reason, exc.field) from exc
-    S = (np.eye(4), T_left_from_right)
+    T_left_from_cam = (np.eye(4), T_left_from_right)   # camera 0 (left), 1 (right)
     Ks = (left0.K, right0.K)
-    T_cam = np.stack([[G[k] @ S[c] for c in (0, 1)] for k in range(n)])   # (N, 2, 4, 4) direct camera poses
+    T_enu_from_cam = np.stack([[G[k] @ T_left_from_cam[c] for c in (0, 1)] for k in range(n)])  # (N, 2, 4, 4) direct
 
     # tie points
     stats = {"exposures": n, "window": int(window), "image_pairs": 0, "image_pairs_matched": 0, "matches": 0,
@@ -375,12 +375,12 @@ def build_problem(store, drive: str, *, window: int = 3, gcp_file: str | None = 
             stats["matches"] += len(m)
             pa, pb = uv_a[m[:, 0]], uv_b[m[:, 1]]
             if ka == kb:
-                keep = epipolar_filter(Ks[ca], T_cam[ka, ca], pa, Ks[cb], T_cam[kb, cb], pb, PAIR_EPIPOLAR_PX * scale)
+                keep = epipolar_filter(Ks[ca], T_enu_from_cam[ka, ca], pa, Ks[cb], T_enu_from_cam[kb, cb], pb, PAIR_EPIPOLAR_PX * scale)
                 stats["epipolar_rejected_in_pair"] += int(np.sum(~keep))
             else:
-                thr = cross_epoch_threshold_px(max(Ks[ca][0, 0], Ks[cb][0, 0]), T_cam[ka, ca], white[ka],
-                                               T_cam[kb, cb], white[kb], EPIPOLAR_BASE_PX * scale)
-                keep = epipolar_filter(Ks[ca], T_cam[ka, ca], pa, Ks[cb], T_cam[kb, cb], pb, thr)
+                thr = cross_epoch_threshold_px(max(Ks[ca][0, 0], Ks[cb][0, 0]), T_enu_from_cam[ka, ca], white[ka],
+                                               T_enu_from_cam[kb, cb], white[kb], EPIPOLAR_BASE_PX * scale)
+                keep = epipolar_filter(Ks[ca], T_enu_from_cam[ka, ca], pa, Ks[cb], T_enu_from_cam[kb, cb], pb, thr)
                 stats["epipolar_rejected_across"] += int(np.sum(~keep))
                 inl = _ransac(Ks[ca], pa[keep], Ks[cb], pb[keep], RANSAC_PX * scale)
                 stats["ransac_rejected"] += int(np.sum(~inl))
@@ -403,7 +403,7 @@ def build_problem(store, drive: str, *, window: int = 3, gcp_file: str | None = 
     kp_index = tr.keypoint_index.copy()
     track = tr.track.copy()
 
-    X, smallest, stats_t = _keep_triangulated(T_cam, Ks, exp, cam, uv, track, tr.count,
+    X, smallest, stats_t = _keep_triangulated(T_enu_from_cam, Ks, exp, cam, uv, track, tr.count,
                                               MAX_START_RESIDUAL_PX * scale)
     stats.update(stats_t)
     keep_track = np.isfinite(X[:, 0])
@@ -429,7 +429,7 @@ def build_problem(store, drive: str, *, window: int = 3, gcp_file: str | None = 
     control_names: list[str] = []
     found_check: list[str] = []
     if gcp_file is not None:
-        cp = _control_tracks(store, gcp_file, check_names, images, image_ids, T_cam, Ks, stats)
+        cp = _control_tracks(store, gcp_file, check_names, images, image_ids, T_enu_from_cam, Ks, stats)
         if cp["uv"].shape[0]:
             base = n_tie
             exp = np.concatenate([exp, cp["exposure"]])
@@ -477,12 +477,12 @@ def build_problem(store, drive: str, *, window: int = 3, gcp_file: str | None = 
                    control_names, found_check, bias_prior, mount_prior, stats, cov_direct)
 
 
-def _keep_triangulated(T_cam, Ks, exp, cam, uv, track, n_tracks, max_residual_px):
+def _keep_triangulated(T_enu_from_cam, Ks, exp, cam, uv, track, n_tracks, max_residual_px):
     """(T, 3) landmarks (NaN rows: dropped tracks), smallest eigenvalues, and counts."""
     if n_tracks == 0:
         return np.zeros((0, 3)), np.zeros(0), {"tracks_parallel": 0, "tracks_behind": 0,
                                                 "tracks_start_residual": 0}
-    Tm = T_cam[exp, cam]
+    Tm = T_enu_from_cam[exp, cam]
     Kinv = np.linalg.inv(np.stack(Ks))[cam]
     X, smallest = _triangulate(Tm[:, :3, 3], Tm[:, :3, :3], Kinv, uv, track, n_tracks)
     parallel = ~(smallest >= 1.0 - np.cos(np.radians(MIN_RAY_ANGLE_DEG)))
@@ -502,7 +502,7 @@ def _keep_triangulated(T_cam, Ks, exp, cam, uv, track, n_tracks, max_residual_px
                          "tracks_start_residual": int(np.sum(gross))}
 
 
-def _control_tracks(store, gcp_file, check_names, images, image_ids, T_cam, Ks, stats) -> dict:
+def _control_tracks(store, gcp_file, check_names, images, image_ids, T_enu_from_cam, Ks, stats) -> dict:
     """Control / check point observations in the drive's images (by source-path basename)."""
     crs, by_image = read_control_points(gcp_file)
     where = {}
@@ -549,7 +549,7 @@ def _control_tracks(store, gcp_file, check_names, images, image_ids, T_cam, Ks, 
             if (k, cc) in seen:
                 raise InputError(f"point {nm} is given twice in one image", "gcp_file")
             seen.add((k, cc))
-            T = T_cam[k, cc]
+            T = T_enu_from_cam[k, cc]
             depth = (T[:3, :3].T @ (xyz[j] - T[:3, 3]))[2]
             if not depth > 0:
                 raise GeometryError(f"control point {nm} lies behind the camera of image {int(image_ids[k, cc])} "
