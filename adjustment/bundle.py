@@ -18,12 +18,16 @@ Levenberg-Marquardt solves it about the mean navigation position (so large ENU c
 lose no digits); ``gtsam.Marginals`` gives the covariances at the solution (the robust
 factors enter with their final Huber weights), converted into mri3d's convention.
 
-What the geometry determines: a bias or mount component is 'determined' when its sigma from
-the data alone — the posterior information of (b, d) minus their priors' information — is
-below ``determined_ratio`` of its prior sigma. Examples: without control points the position
-bias is a datum shift no image can see; on a straight drive the lever arm shifts every camera
-by the same vector and is invisible too; on flat ground a heading bias and a boresight yaw turn
-the cameras alike, so with both estimated neither is determined (their difference is).
+What the data determine: a bias or mount component is 'determined' when its sigma without its own
+group's prior — the posterior information of (b, d) with the prior of that group (bias or mount)
+taken out, the other group's prior kept — is below ``determined_ratio`` of its prior sigma. So the
+mount is judged on the images, the navigation and the stated bias prior (the INS's own accuracy),
+and the bias on the images, the navigation and the mount prior. Examples: without control points
+the position bias is a datum shift no image can see; on a straight drive the lever arm shifts
+every camera by the same vector, which only the GNSS position-bias prior pins (undetermined when
+that prior is wider than the lever arm's); on level ground a boresight yaw and a heading bias turn
+the cameras alike, so the boresight yaw is known only to about the heading-bias prior (the report
+gives the correlation of the two).
 """
 
 from __future__ import annotations
@@ -73,7 +77,7 @@ _B, _D = gtsam.symbol("b", 0), gtsam.symbol("d", 0)
 class NavigationBias:
     """The drive-wide GNSS/INS bias: position ``t_enu_m`` (3,) and attitude ``theta_enu_rad`` (3,)
     (a left rotation of the IMU attitude, ENU). ``covariance`` (6, 6) of (t, theta);
-    ``sigma_geometry`` (6,) the sigmas from the data alone (inf: none); ``determined`` (6,) bool."""
+    ``sigma_geometry`` (6,) the sigmas without the bias prior (inf: none); ``determined`` (6,) bool."""
 
     t_enu_m: np.ndarray
     theta_enu_rad: np.ndarray
@@ -88,8 +92,10 @@ class MountCorrection:
     R_nominal, t_nominal + delta_lever_arm_m), the error model of ``mri3d.pose.georeference``.
 
     ``T_imu_from_left`` (4, 4) is the corrected mount; ``covariance`` (6, 6) of
-    (delta_lever_arm_m, delta_boresight_rad); ``sigma_geometry`` (6,), ``determined`` (6,) as for
-    the bias, in :data:`MOUNT_COMPONENTS` order.
+    (delta_lever_arm_m, delta_boresight_rad); ``sigma_geometry`` (6,) the sigmas without the mount
+    prior, ``determined`` (6,) as for the bias, in :data:`MOUNT_COMPONENTS` order;
+    ``correlation_with_bias`` (6, 6) correlation of these components (rows) with the bias's
+    (columns, :data:`BIAS_COMPONENTS` order), None when the bias is not estimated.
     """
 
     delta_lever_arm_m: np.ndarray
@@ -98,6 +104,7 @@ class MountCorrection:
     covariance: np.ndarray
     sigma_geometry: np.ndarray
     determined: np.ndarray
+    correlation_with_bias: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -292,7 +299,7 @@ def _graph(G, G_cov, M, rig, obs, L0, control, origin, bias, mount, huber_k):
 
 
 def _drive_wide(marginals, values, bias, mount, M, ratio):
-    """Bias and mount results with their 'determined' flags from the data-alone information."""
+    """Bias and mount results with their 'determined' flags (see the module docstring)."""
     keys = [(k, p) for k, p in ((_B, bias), (_D, mount)) if p is not None]
     if not keys:
         return None, None, (), ()
@@ -304,8 +311,13 @@ def _drive_wide(marginals, values, bias, mount, M, ratio):
     Cov = np.block([[cov.at(keys[a][0], keys[c][0]) for c in range(m)] for a in range(m)])
     prior_info = np.concatenate([1.0 / p.sigma ** 2 for _, p in keys])
     sigma_prior = np.concatenate([p.sigma for _, p in keys])
-    data = _sym(Lam) - np.diag(prior_info) + _WEAK * np.diag(prior_info)
-    sigma_geo = np.sqrt(np.clip(np.diag(np.linalg.inv(data)), 0.0, None))
+    Lam = _sym(Lam)
+    sigma_geo = np.empty(6 * m)
+    for a in range(m):
+        sl = slice(6 * a, 6 * a + 6)
+        own = np.zeros(6 * m)
+        own[sl] = (1.0 - _WEAK) * prior_info[sl]       # this group's prior out (a trace kept: invertible)
+        sigma_geo[sl] = np.sqrt(np.clip(np.diag(np.linalg.inv(Lam - np.diag(own)))[sl], 0.0, None))
     sigma_geo = np.where(sigma_geo > 0.5 / np.sqrt(_WEAK) * sigma_prior, np.inf, sigma_geo)
     det = sigma_geo < ratio * sigma_prior
     out = {}
@@ -323,7 +335,11 @@ def _drive_wide(marginals, values, bias, mount, M, ratio):
             T = np.eye(4)
             T[:3, :3] = so3.exp(v[3:]) @ M[:3, :3]
             T[:3, 3] = M[:3, 3] + v[:3]
-            out[k] = MountCorrection(v[:3].copy(), v[3:].copy(), T, c, sg, dt)
+            corr = None
+            if bias is not None:
+                sd = np.sqrt(np.clip(np.diag(Cov), 1e-300, None))
+                corr = Cov[6:12, 0:6] / np.outer(sd[6:12], sd[0:6])
+            out[k] = MountCorrection(v[:3].copy(), v[3:].copy(), T, c, sg, dt, corr)
     return out.get(_B), out.get(_D), tuple(names_det), tuple(names_undet)
 
 

@@ -30,9 +30,12 @@ import numpy as np
 
 from mri3d.errors import GeometryError, InputError, NotFoundError
 
-CALIBRATE_CHOICES = ("boresight", "lever-arm")
-_MOUNT_NAMES = {"boresight": ("mount.boresight_x", "mount.boresight_y", "mount.boresight_z"),
-                "lever-arm": ("mount.lever_arm_x", "mount.lever_arm_y", "mount.lever_arm_z")}
+_AXES = ("x", "y", "z")
+_MOUNT_NAMES = {"boresight": tuple(f"mount.boresight_{a}" for a in _AXES),
+                "lever-arm": tuple(f"mount.lever_arm_{a}" for a in _AXES),
+                **{f"boresight-{a}": (f"mount.boresight_{a}",) for a in _AXES},
+                **{f"lever-arm-{a}": (f"mount.lever_arm_{a}",) for a in _AXES}}
+CALIBRATE_CHOICES = tuple(_MOUNT_NAMES)  # a whole part, or one of its components along an IMU axis
 DEFAULT_MAX_TRACKS = 2000  # the longest tie-point tracks kept (see adjust_stored_drive)
 INLIER_WEIGHT = 0.5  # an observation with a lower Huber weight is an outlier for the stored landmarks
 Y_PARALLAX_DEFINITION = ("v residual of the left observation minus v residual of the right observation of one "
@@ -54,7 +57,8 @@ def _check_calibrate(calibrate) -> tuple[str, ...]:
     for c in calibrate or ():
         c = str(c).strip().lower().replace("_", "-")
         if c not in CALIBRATE_CHOICES:
-            raise InputError(f"{c!r} is not one of {', '.join(CALIBRATE_CHOICES)}", "calibrate")
+            raise InputError(f"{c!r} is not one of {', '.join(CALIBRATE_CHOICES)} (IMU axes: x forward, y left, "
+                             "z up)", "calibrate")
         if c not in out:
             out.append(c)
     return tuple(out)
@@ -116,7 +120,7 @@ def _bias_json(bias, names) -> dict | None:
     }
 
 
-def _mount_json(mount, names, requested) -> dict | None:
+def _mount_json(mount, names, requested, bias_names) -> dict | None:
     if mount is None:
         return None
     sigma = np.sqrt(np.clip(np.diag(mount.covariance), 0.0, None))
@@ -127,6 +131,9 @@ def _mount_json(mount, names, requested) -> dict | None:
         "sigma_geometry": {"lever_arm_m": mount.sigma_geometry[:3],
                            "boresight_deg": np.degrees(mount.sigma_geometry[3:])},
         "determined": dict(zip(names, mount.determined.tolist())),
+        "correlation_with_bias": (None if mount.correlation_with_bias is None else
+                                  {"rows": list(names), "columns": list(bias_names),
+                                   "matrix": mount.correlation_with_bias}),
         "T_imu_from_left": mount.T_imu_from_left,
     }
 
@@ -167,8 +174,9 @@ def adjust_stored_drive(store, drive: str, *, calibrate=(), gcp_file: str | None
                         window: int = 3, max_tracks: int | None = DEFAULT_MAX_TRACKS, apply: bool = True) -> dict:
     """Adjust one stored drive (name or id) and, with ``apply``, store its adjusted poses, landmarks and the run.
 
-    calibrate : subset of {"boresight", "lever-arm"}; any of them estimates the mount correction (both parts
-        are always in the model then; the request decides which must be determined).
+    calibrate : subset of :data:`CALIBRATE_CHOICES`: "boresight", "lever-arm", or one component along an IMU
+        axis ("boresight-x", ..., "lever-arm-z"); any of them estimates the mount correction (all six components
+        are in the model then, each with its stored prior; the request decides which must be determined).
     gcp_file : control points (as ``mri3d resect`` reads them), tied to tracks by ``build_problem``;
         check_names : those of them held out as check points.
     window : each exposure is matched with the next ``window`` exposures (``build_problem``).
@@ -203,10 +211,13 @@ def adjust_stored_drive(store, drive: str, *, calibrate=(), gcp_file: str | None
     timings["adjust"] = time.perf_counter() - t0
 
     report = _report(row, problem, result, calibrate, options)
-    missing = [name for c in calibrate for name in _MOUNT_NAMES[c] if name in result.undetermined]
+    missing = list(dict.fromkeys(name for c in calibrate for name in _MOUNT_NAMES[c] if name in result.undetermined))
     if missing:
-        hint = ("; on level ground a boresight yaw and a heading bias turn the cameras alike, with control points "
-                "or without" if "mount.boresight_z" in missing else "")
+        hint = ("; on level ground a boresight yaw and a heading bias turn the cameras alike, so the yaw is known "
+                "only to the INS heading-bias prior, with control points or without" if "mount.boresight_z" in missing
+                else "")
+        hint += ("; a lever arm shifts every camera alike on a straight drive, which only the GNSS position-bias "
+                 "prior can tell apart" if any(n.startswith("mount.lever_arm") for n in missing) else "")
         reason = (f"the drive's geometry does not determine {', '.join(missing)} (asked for by calibrate="
                   f"{','.join(calibrate)}){hint}; nothing was applied: drop it from --calibrate, or run with "
                   f"--no-apply to see the report")
@@ -268,7 +279,7 @@ def _report(row, problem, result, calibrate, options) -> dict:
             "exposures": exposures,
         },
         "bias": _bias_json(result.bias, BIAS_COMPONENTS),
-        "mount": _mount_json(result.mount, MOUNT_COMPONENTS, calibrate),
+        "mount": _mount_json(result.mount, MOUNT_COMPONENTS, calibrate, BIAS_COMPONENTS),
         "determined": list(result.determined), "undetermined": list(result.undetermined),
         "control": _points_json(list(problem.control_names), control_res),
         "check": _points_json(list(problem.check_names), result.check_residuals_m),

@@ -61,7 +61,8 @@ def _print_summary(r: dict) -> None:
 @db_option
 @click.option("--drive", help="Drive name or id (default: the only drive).")
 @click.option("--calibrate", default="",
-              help="Also estimate the mount: boresight, lever-arm or both (comma-separated).")
+              help="Also estimate the mount and require these parts of it to be determined: boresight, lever-arm, "
+                   "or single components boresight-x|y|z, lever-arm-x|y|z (IMU axes; comma-separated).")
 @click.option("--gcp", "gcp_file", type=click.Path(dir_okay=False, exists=True),
               help="Control points file (CSV or gcp_list, as mri3d resect reads).")
 @click.option("--check", "check_names", multiple=True, help="Hold this control point out as a check point (repeat).")

@@ -256,6 +256,8 @@ def test_bad_input_and_unknown_drive(karlsruhe_db, tmp_path, use_problem):
             service.adjust_stored_drive(store, "no such drive")
         with pytest.raises(InputError, match="calibrate"):
             service.adjust_stored_drive(store, DRIVE, calibrate=("intrinsics",))
+        with pytest.raises(InputError, match="IMU axes"):
+            service.adjust_stored_drive(store, DRIVE, calibrate="boresight-w")
     for args in (["--drive", "nope"], ["--calibrate", "focal"], ["--window", "0"], ["--max-tracks", "5"]):
         result = CliRunner().invoke(main, ["adjust", "--db", str(path), *args])
         assert result.exit_code == 2, (args, result.output)
@@ -268,9 +270,10 @@ def test_bad_input_and_unknown_drive(karlsruhe_db, tmp_path, use_problem):
         assert service.adjustment_summary(store, store.find_drive(DRIVE)["id"]) is None
 
 
-def _synthetic_problem(problem, bias: bool):
+def _synthetic_problem(problem, bias: bool, heading_sigma_deg: float = 0.1):
     """The 10 Karlsruhe exposures' ids on a synthetic drive with a 90 degree turn, a 0.5 deg boresight error and
-    control points (1 cm) on landmarks along it; with or without the drive-wide navigation bias."""
+    control points (1 cm) on landmarks along it; with or without the drive-wide navigation bias (prior 0.3 m,
+    0.1 deg in roll and pitch, ``heading_sigma_deg`` in heading)."""
     s = make_bundle_scene(n_exposures=len(problem.pair_ids), spacing_m=3.0, turn_deg=90.0, seed=3,
                           bias_t_enu_m=np.zeros(3), bias_theta_enu_rad=np.zeros(3),
                           sigma_lever_arm_m=(0.01, 0.01, 0.01), landmarks_per_exposure=40)
@@ -282,27 +285,48 @@ def _synthetic_problem(problem, bias: bool):
         rig=StereoRig(s.K_left, s.K_right, s.T_left_from_right), observations=obs,
         keypoint_index=np.arange(obs.count), landmarks_enu=None, control=control, check=None,
         control_names=[f"gcp{k}" for k in range(len(gcp))], check_names=[],
-        bias_prior=BiasPrior([0.3, 0.3, 0.3], np.radians([0.1, 0.1, 0.1])) if bias else None,
+        bias_prior=BiasPrior([0.3, 0.3, 0.3], np.radians([0.1, 0.1, heading_sigma_deg])) if bias else None,
         mount_prior=MountPrior(s.sigma_lever_arm_m, s.sigma_boresight_rad),
         statistics={"synthetic": True}, direct_covariance=None), s
 
 
-def test_boresight_yaw_and_heading_bias_are_one_unknown_on_flat_ground(karlsruhe_db, tmp_path, problem,
+def test_boresight_yaw_is_known_to_the_heading_bias_prior_on_level_ground(karlsruhe_db, tmp_path, problem,
                                                                          monkeypatch):
-    """With the drive-wide bias estimated, even control points see only boresight yaw minus heading bias:
-    calibrating the boresight is refused on its yaw alone, and the report says so."""
-    synthetic, _ = _synthetic_problem(problem, bias=True)
-    monkeypatch.setattr(service, "build_problem", lambda store, drive, **kw: synthetic)
+    """With the drive-wide bias estimated, even control points see only boresight yaw minus heading bias: the
+    yaw is known to about the INS heading-bias prior, and the two are all but fully correlated. A 0.1 deg
+    heading prior (a fifth of the 0.5 deg boresight prior) determines it; a 1 deg one does not, and then
+    ``calibrate=boresight`` is refused on the yaw alone while ``boresight-x,boresight-y`` is applied."""
+    tight, scene = _synthetic_problem(problem, bias=True, heading_sigma_deg=0.1)
+    monkeypatch.setattr(service, "build_problem", lambda store, drive, **kw: tight)
     path = copy_db(karlsruhe_db, tmp_path / "y.sqlite")
     with Store(path, create=False) as store:
         before = snapshot(store)
         report = service.adjust_stored_drive(store, DRIVE, calibrate=["boresight"], apply=False)
+        m = report["mount"]
+        assert all(m["determined"][f"mount.boresight_{a}"] for a in "xyz"), m["determined"]
+        assert report["refused"] is None
+        sigma_z = m["sigma_boresight_deg"][2]
+        assert 0.5 * 0.1 < sigma_z < 1.05 * 0.1, sigma_z              # the heading prior, not the images
+        corr = np.array(m["correlation_with_bias"]["matrix"])
+        assert m["correlation_with_bias"]["columns"][5] == "bias.theta_u"
+        assert abs(corr[5, 5]) > 0.9, corr[5, 5]
+        err = np.array(m["boresight_deg"]) - np.degrees(scene.boresight_error_rad)
+        assert np.all(np.abs(err) < 3 * np.array(m["sigma_boresight_deg"])), (err, m["sigma_boresight_deg"])
+
+        wide, _ = _synthetic_problem(problem, bias=True, heading_sigma_deg=1.0)
+        monkeypatch.setattr(service, "build_problem", lambda store, drive, **kw: wide)
+        report = service.adjust_stored_drive(store, DRIVE, calibrate=["boresight"], apply=False)
         det = report["mount"]["determined"]
         assert det["mount.boresight_x"] and det["mount.boresight_y"] and not det["mount.boresight_z"], det
         assert report["refused"]["components"] == ["mount.boresight_z"]
+        assert "heading-bias prior" in report["refused"]["reason"]
         with pytest.raises(GeometryError, match="mount.boresight_z"):
             service.adjust_stored_drive(store, DRIVE, calibrate=["boresight"])
         assert snapshot(store) == before
+        report = service.adjust_stored_drive(store, DRIVE, calibrate="boresight-x,boresight-y")
+        assert report["applied"] and report["refused"] is None
+        assert report["options"]["calibrate"] == ["boresight-x", "boresight-y"]
+        assert store.latest_adjustment(store.find_drive(DRIVE)["id"])["id"] == report["run_id"]
 
 
 def test_an_estimated_mount_is_stored_with_the_run(karlsruhe_db, tmp_path, problem, monkeypatch):
