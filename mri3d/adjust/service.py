@@ -329,15 +329,17 @@ def _apply(store, row, problem, result, options, report) -> int:
     return int(run_id)
 
 
-def adjustment_summary(store, drive_id: int) -> dict | None:
+def adjustment_summary(store, drive_id: int, exposures: bool = False) -> dict | None:
     """The latest adjustment run of a drive as the drive audit shows it (None when there is none): run id,
-    created_at, applied, options, and the report without its per-exposure list."""
+    created_at, applied, options, and the report without its per-exposure list (kept with ``exposures``:
+    the audit report's plot of the pose corrections along the track draws it)."""
     run = store.latest_adjustment(int(drive_id))
     if run is None:
         return None
     rep = dict(run["report"] or {})
     corrections = dict(rep.get("pose_corrections") or {})
-    corrections.pop("exposures", None)
+    if not exposures:
+        corrections.pop("exposures", None)
     rep["pose_corrections"] = corrections
     for key in ("options", "drive"):
         rep.pop(key, None)

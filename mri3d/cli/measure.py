@@ -227,6 +227,7 @@ def resect_command(control_points, image_name, camera_file, image_id, db_path, a
 @reports_errors
 def audit_command(db_path, out_dir, drive, max_rms_px, min_tie_points, max_sigma_h_m, progress):
     """Quality audit (y-parallax, DOP, pose sigmas) of the stored pairs, as a report."""
+    from mri3d.adjust.service import adjustment_summary
     from mri3d.quality import audit
     from mri3d.quality.audit_report import write_report
 
@@ -237,6 +238,7 @@ def audit_command(db_path, out_dir, drive, max_rms_px, min_tie_points, max_sigma
             raise InputError("the database holds no drive", "drive")
         for name in drives:
             result = audit.audit_drive(store, name, thresholds, progress=progress)
+            result["adjustment"] = adjustment_summary(store, result["drive"]["id"], exposures=True)
             if not result["pairs"]:
                 click.echo(f"drive {result['drive']['name']}: no pairs, no report")
                 continue

@@ -78,6 +78,88 @@ def _plot_y_track(audit: dict, path: Path) -> None:
     plt.close(fig)
 
 
+def _plot_adjustment(audit: dict, path: Path) -> None:
+    """Pose corrections of the latest adjustment along the track, and the left cameras' horizontal
+    1-sigma before (direct) and after (adjusted)."""
+    plt = _plt()
+    ex = audit["adjustment"]["report"]["pose_corrections"]["exposures"]
+    k = np.arange(len(ex))
+    shift = np.array([e["shift_m"] for e in ex], float)
+    rot = np.array([e["rotation_deg"] for e in ex], float)
+    sh = lambda key: np.array([np.hypot(*(e[key] or [np.nan, np.nan])[:2]) for e in ex], float)
+    fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 6), dpi=110, sharex=True)
+    a1.plot(k, shift, "o-", ms=3, label="position shift (m)")
+    a1.set_ylabel("shift (m)")
+    r = a1.twinx()
+    r.plot(k, rot, "s-", ms=3, color="tab:orange", label="rotation (deg)")
+    r.set_ylabel("rotation (deg)")
+    a1.legend(loc="upper left", fontsize=8)
+    r.legend(loc="upper right", fontsize=8)
+    a1.set_title("Adjusted minus direct pose of each left camera")
+    a1.grid(True, lw=0.3)
+    a2.plot(k, sh("sigma_before_enu_m"), "o-", ms=3, label="direct (GNSS/INS)")
+    a2.plot(k, sh("sigma_after_enu_m"), "s-", ms=3, label="adjusted")
+    a2.set_ylim(bottom=0)
+    a2.set_ylabel("horizontal 1-sigma (m)")
+    a2.set_xlabel("exposure along the track")
+    a2.legend(loc="best", fontsize=8)
+    a2.grid(True, lw=0.3)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def _adjustment_html(adj: dict | None) -> str:
+    """The 'Adjustment' section: the latest ``mri3d adjust`` run of the drive, or a line saying there is none."""
+    if not adj:
+        return "<p>The drive has not been adjusted (<code>mri3d adjust</code>): its poses are the direct ones.</p>"
+    rep = adj["report"]
+    res, yp, pc = rep["image_residuals_px"], rep["y_parallax_px"], rep["pose_corrections"]
+    ba = lambda d, key: f"{_fmt(d['before'][key])} &rarr; {_fmt(d['after'][key])}"
+    rows = [
+        ["run", f"{adj['run_id']} ({_fmt(adj['created_at'])}), {'applied' if adj['applied'] else 'report only'}"],
+        ["options", _fmt(", ".join(f"{k}={v}" for k, v in (adj.get("options") or {}).items()))],
+        ["exposures / observations / landmarks",
+         f"{rep['exposures']} / {rep['observations']} ({rep['inlier_observations']} inliers) / {rep['landmarks']}"],
+        ["image residual RMS (px), before &rarr; after", ba(res, "rms")],
+        ["image residual median (px), before &rarr; after", ba(res, "median")],
+        ["y-parallax RMS (px), before &rarr; after", ba(yp, "rms")],
+        ["pose correction, position (m): median / max",
+         f"{_fmt(pc['position_m']['median'])} / {_fmt(pc['position_m']['max'])}"],
+        ["pose correction, rotation (deg): median / max",
+         f"{_fmt(pc['rotation_deg']['median'], 4)} / {_fmt(pc['rotation_deg']['max'], 4)}"],
+        ["iterations, sigma0", f"{rep['iterations']}, {_fmt(rep['sigma0'])}"],
+    ]
+    table = "<table><tbody>" + "".join(f"<tr><th>{k}</th><td>{v}</td></tr>" for k, v in rows) + "</tbody></table>"
+    parts = [table]
+    b, m = rep.get("bias"), rep.get("mount")
+    drive_rows = []
+    if b:
+        names = b["components"]
+        vals = list(b["position_m"]) + list(b["attitude_deg"])
+        sig = list(b["sigma_position_m"]) + list(b["sigma_attitude_deg"])
+        drive_rows += [[n, v, s, "m" if i < 3 else "deg", "yes" if b["determined"][n] else "no"]
+                       for i, (n, v, s) in enumerate(zip(names, vals, sig))]
+    if m:
+        names = m["components"]
+        vals = list(m["lever_arm_m"]) + list(m["boresight_deg"])
+        sig = list(m["sigma_lever_arm_m"]) + list(m["sigma_boresight_deg"])
+        drive_rows += [[n, v, s, "m" if i < 3 else "deg", "yes" if m["determined"][n] else "no"]
+                       for i, (n, v, s) in enumerate(zip(names, vals, sig))]
+    if drive_rows:
+        parts.append("<h3>Navigation bias (ENU) and mount correction (IMU axes)</h3>"
+                     + _table(["component", "estimate", "1-sigma", "unit", "determined"], drive_rows))
+    if rep.get("refused"):
+        parts.append(f"<p><strong>Refused:</strong> {_fmt(rep['refused']['reason'])}</p>")
+    for key, title in (("control", "Control points"), ("check", "Check points")):
+        pts = rep.get(key) or {}
+        if pts.get("count"):
+            parts.append(f"<h3>{title} (estimated minus known, ENU m; RMS {_fmt(pts['rms_m'])} m)</h3>" + _table(
+                ["name", "e", "n", "u", "|r|"],
+                [[p["name"], *p["residual_enu_m"], p["residual_m"]] for p in pts["points"]]))
+    return "".join(parts)
+
+
 def _plot_histogram(audit: dict, path: Path) -> None:
     plt = _plt()
     h = audit["summary"]["y_parallax_histogram"]
@@ -193,6 +275,8 @@ def _html(audit: dict, images: dict[str, Path]) -> str:
             ("y_parallax_track", images["y_parallax_track"], "Median |y-parallax| and RMS y-parallax per pair."),
             ("y_parallax_histogram", images["y_parallax_histogram"], "All tie points of the drive."),
             ("quality_map", images["quality_map"], "Left camera positions (ENU), coloured by RMS y-parallax."),
+            *([("adjustment_track", images["adjustment_track"], ("The latest adjustment: pose corrections and "
+                "horizontal pose sigmas along the track."))] if "adjustment_track" in images else []),
         ])
     return f"""<!DOCTYPE html>
 <html lang="en"><head><meta charset="utf-8"><title>mri3d audit: {html.escape(drive['name'])}</title>
@@ -210,6 +294,7 @@ intersection (Liu et al.). DOP is with unit image noise; predicted sigmas use {a
 noise and the stored pose covariance (ENU metres).</p>
 <h2>Summary</h2>{summary}
 <h2>Failing pairs</h2>{failing}
+<h2>Adjustment</h2>{_adjustment_html(audit.get("adjustment"))}
 <h2>Plots</h2>{figures}
 <h2>Pairs</h2>{per_pair}
 </body></html>
@@ -226,6 +311,8 @@ def write_report(drive_audit: dict, out_dir) -> dict[str, Path]:
     paths["audit_json"].write_text(json.dumps(drive_audit, indent=2))
     plotters = {"dop_track": _plot_dop, "y_parallax_track": _plot_y_track,
                 "y_parallax_histogram": _plot_histogram, "quality_map": _plot_map}
+    if (adj := drive_audit.get("adjustment")) and adj["report"]["pose_corrections"].get("exposures"):
+        plotters["adjustment_track"] = _plot_adjustment
     images = {}
     for name, plot in plotters.items():
         images[name] = out / f"{name}.png"

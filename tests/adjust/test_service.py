@@ -211,6 +211,34 @@ def test_the_run_is_recorded_and_the_audit_and_image_json_show_it(adjusted):
     assert result.exit_code == 0 and json.loads(result.output)["pose_source"] == "adjusted"
 
 
+def test_the_audit_report_has_the_adjustment_section_and_plot(adjusted, tmp_path):
+    path, report, _, _ = adjusted
+    out = tmp_path / "audit"
+    result = CliRunner().invoke(main, ["audit", "--db", str(path), "--out", str(out), "--no-progress"])
+    assert result.exit_code == 0, result.output
+    audit = json.loads((out / "audit.json").read_text())
+    adj = audit["adjustment"]
+    assert adj["run_id"] == report["run_id"] and len(adj["report"]["pose_corrections"]["exposures"]) == 10
+    assert (out / "adjustment_track.png").stat().st_size > 10_000
+    html_text = (out / "report.html").read_text()
+    section = html_text[html_text.index("<h2>Adjustment</h2>"):html_text.index("<h2>Plots</h2>")]
+    rms = report["image_residuals_px"]
+    assert f"{rms['before']['rms']:.3f} &rarr; {rms['after']['rms']:.3f}" in section
+    assert f"run</th><td>{report['run_id']} " in section and "applied" in section
+    assert 'data-file="adjustment_track.png"' in html_text
+    for name in ("bias.t_e", "bias.theta_u"):
+        assert f"<td>{name}</td>" in section
+
+
+def test_the_audit_report_of_a_drive_never_adjusted_says_so(karlsruhe_db, tmp_path):
+    out = tmp_path / "audit"
+    result = CliRunner().invoke(main, ["audit", "--db", str(karlsruhe_db), "--out", str(out), "--no-progress"])
+    assert result.exit_code == 0, result.output
+    assert json.loads((out / "audit.json").read_text())["adjustment"] is None
+    assert "has not been adjusted" in (out / "report.html").read_text()
+    assert not (out / "adjustment_track.png").exists()
+
+
 def test_no_apply_changes_nothing(karlsruhe_db, tmp_path, use_problem):
     path = copy_db(karlsruhe_db, tmp_path / "n.sqlite")
     with Store(path, create=False) as store:
