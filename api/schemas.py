@@ -83,6 +83,14 @@ class Camera(Schema):
     rectified = fields.Boolean(metadata={"description": "True if the images are stereo-rectified."})
     T_imu_from_cam = _matrix("4x4 rigid transform, camera frame (OpenCV: x right, y down, z forward) to the "
                              "vehicle body (imu) frame; translation (lever arm) in metres.")
+    mount_calibration = fields.Dict(allow_none=True, metadata={
+        "description": "The rig's latest applied mount calibration (`mri3d adjust --calibrate`), null when there is "
+                       "none: run_id, drive_id, created_at, T_imu_from_cam (this camera's calibrated mount, 4x4, "
+                       "m; `T_imu_from_cam` above stays the written one the direct poses were computed with), "
+                       "delta_lever_arm_m and delta_boresight_deg (the correction of the rig's left camera, IMU "
+                       "axes; boresight a left rotation) with sigma_lever_arm_m and sigma_boresight_deg, "
+                       "determined (per component: did the drive's geometry determine it), calibrate (what was "
+                       "asked)."})
 
 
 class Position(Schema):

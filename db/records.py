@@ -197,6 +197,13 @@ def latest_adjustment(db: Database, drive_id: int) -> dict | None:
     return _run(rows[0]) if rows else None
 
 
+def latest_mount_calibration(db: Database, rig_id: int) -> dict | None:
+    """The rig's newest applied adjustment run that estimated the mount, or None."""
+    rows = list(db["adjustment_run"].rows_where("rig_id = ? AND applied = 1 AND T_imu_from_left IS NOT NULL",
+                                                [rig_id], order_by="id DESC", limit=1))
+    return _run(rows[0]) if rows else None
+
+
 # ---- reads ------------------------------------------------------------------------
 
 _IMAGE_SQL = """

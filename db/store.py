@@ -139,6 +139,11 @@ class _Reads:
         """The drive's newest adjustment run (as :meth:`adjustment_runs`), or None."""
         return records.latest_adjustment(self._db, drive_id)
 
+    def latest_mount_calibration(self, rig_id: int) -> dict | None:
+        """The rig's newest applied adjustment run that estimated the mount (as :meth:`adjustment_runs`: its
+        ``T_imu_from_left`` is the calibrated mount of the rig's left camera), or None."""
+        return records.latest_mount_calibration(self._db, rig_id)
+
     def stored_at(self, kind: str, drive_id: int, t_s: float) -> int | None:
         """Id of the drive's pair (``kind`` "pair") or image ("image") at exactly ``t_s`` (s), or None."""
         return records.stored_at(self._db, kind, drive_id, t_s)
@@ -307,7 +312,7 @@ class Store(_Reads):
     - lifecycle: ``Store(path, busy_timeout_s, create)``, ``close()``, context manager, ``path``;
     - catalogue reads: ``counts``, ``get_project``, ``camera_rig_id``, ``find_drive``, ``drive_names``,
       ``drive_project_id``, ``pair_count``, ``sample_times``, ``ingest_runs``, ``stored_at``,
-      ``adjustment_runs``, ``latest_adjustment``;
+      ``adjustment_runs``, ``latest_adjustment``, ``latest_mount_calibration``;
     - image/pair/pose reads: ``get_image``, ``get_pair``, ``pair_of_image``, ``pair_ids``, ``image_ids``
       (spatial box filter), ``pose_history``, ``direct_pose``, ``resection_poses``, ``terrain_maps``;
     - feature/landmark/retrieval reads: ``get_features``, ``images_with_features_among``,

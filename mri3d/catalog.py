@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 from pyproj import Geod
 
+from mri3d.adjustment import so3
 from mri3d.db.store import SUFFIXES, Store
 from mri3d.errors import InputError, NotFoundError, StorageError
 from mri3d.frames.geodesy import LocalFrame, check_geodetic, crs_from_geodetic, near_box, transformation_description
@@ -63,6 +64,29 @@ def attitude_deg(R_enu_from_cam: np.ndarray) -> dict:
             dict(roll=roll, pitch=pitch, yaw=yaw, omega=omega, phi=phi, kappa=kappa).items()}
 
 
+def mount_calibration_json(store: Store, rig_id: int, T_imu_from_cam_written) -> dict | None:
+    """The rig's latest applied mount calibration (``mri3d adjust --calibrate``) as it applies to one of its
+    cameras, or None. The run estimates the left camera's mount; the rig is rigid, so camera c's calibrated
+    mount is ``T_imu_from_left_cal @ inv(T_imu_from_left_written) @ T_imu_from_c_written``."""
+    run = store.latest_mount_calibration(int(rig_id))
+    if run is None:
+        return None
+    cal = np.array(run["T_imu_from_left"], float)
+    d_l, d_b = np.array(run["delta_lever_arm_m"], float), np.array(run["delta_boresight_rad"], float)
+    written_left = np.eye(4)
+    written_left[:3, :3] = so3.exp(-d_b) @ cal[:3, :3]
+    written_left[:3, 3] = cal[:3, 3] - d_l
+    T_cam = cal @ np.linalg.inv(written_left) @ np.array(T_imu_from_cam_written, float)
+    sigma = np.sqrt(np.clip(np.diag(np.array(run["mount_covariance"], float)), 0.0, None))
+    names = ("lever_arm_x", "lever_arm_y", "lever_arm_z", "boresight_x", "boresight_y", "boresight_z")
+    return {"run_id": run["id"], "drive_id": run["drive_id"], "created_at": run["created_at"], "frame": "imu",
+            "T_imu_from_cam": T_cam.tolist(),
+            "delta_lever_arm_m": d_l.tolist(), "sigma_lever_arm_m": sigma[:3].tolist(),
+            "delta_boresight_deg": np.degrees(d_b).tolist(), "sigma_boresight_deg": np.degrees(sigma[3:]).tolist(),
+            "determined": dict(zip(names, map(bool, run["mount_determined"]))),
+            "calibrate": list((run.get("options") or {}).get("calibrate") or [])}
+
+
 def image_json(store: Store, image_id: int, frame: LocalFrame | None = None, crs: str | None = None) -> dict:
     """One image with its camera and its current pose in ENU, ECEF and geodetic, with covariance."""
     row = store.get_image(check_id(image_id, "image_id"))
@@ -84,7 +108,8 @@ def image_json(store: Store, image_id: int, frame: LocalFrame | None = None, crs
         "time": time_json(row["t_s"], row["time_scale"], row["time_origin_s"], row["source_time"]),
         "camera": {"name": row["camera_name"], "K": row["K"], "dist": row["dist"],
                    "size_px": [row["width_px"], row["height_px"]], "rectified": bool(row["rectified"]),
-                   "T_imu_from_cam": row["T_imu_from_cam"]},
+                   "T_imu_from_cam": row["T_imu_from_cam"],
+                   "mount_calibration": mount_calibration_json(store, row["rig_id"], row["T_imu_from_cam"])},
         "position": position,
         "R_enu_from_cam": T_enu_from_cam[:3, :3].tolist(),
         "T_enu_from_cam": T_enu_from_cam.tolist(),

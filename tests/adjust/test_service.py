@@ -375,6 +375,24 @@ def test_an_estimated_mount_is_stored_with_the_run(karlsruhe_db, tmp_path, probl
         assert np.array(run["T_imu_from_left"]).shape == (4, 4)
         assert store.get_image(1)["pose_source"] == "adjusted"
         assert report["control"]["count"] == len(synthetic.control.index) and report["control"]["rms_m"] < 0.05
+    # stored with the rig: every image of the rig shows its camera's calibrated mount beside the written one
+    client = create_app({"DB_PATH": str(path), "TESTING": True}).test_client()
+    pair = client.get("/api/v1/pairs/1").get_json()
+    left, right = pair["left"]["camera"], pair["right"]["camera"]
+    cal_l, cal_r = left["mount_calibration"], right["mount_calibration"]
+    assert cal_l["run_id"] == cal_r["run_id"] == report["run_id"] and cal_l["calibrate"] == ["boresight"]
+    np.testing.assert_allclose(cal_l["delta_boresight_deg"], report["mount"]["boresight_deg"], atol=1e-12)
+    np.testing.assert_allclose(cal_l["sigma_boresight_deg"], report["mount"]["sigma_boresight_deg"], rtol=1e-9)
+    # the rig is rigid: the run's correction of the left camera's written mount (the problem's nominal, the
+    # synthetic drive's here), delta = T_cal inv(T_written), is carried to each camera's written mount
+    delta = np.array(run["T_imu_from_left"]) @ np.linalg.inv(synthetic.navigation.T_imu_from_left)
+    for cam in (left, right):
+        np.testing.assert_allclose(cam["mount_calibration"]["T_imu_from_cam"], delta @ np.array(cam["T_imu_from_cam"]),
+                                   atol=1e-9)
+    angle = np.degrees(np.arccos((np.trace(delta[:3, :3]) - 1) / 2))
+    assert np.isclose(angle, np.linalg.norm(report["mount"]["boresight_deg"]), rtol=1e-6)
+    untouched = create_app({"DB_PATH": str(karlsruhe_db), "TESTING": True}).test_client()
+    assert untouched.get("/api/v1/images/1").get_json()["camera"]["mount_calibration"] is None
 
 
 def test_migration_0005_on_an_old_database(tmp_path):

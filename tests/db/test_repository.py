@@ -76,6 +76,7 @@ def test_every_read_returns_plain_types(store):
         "stored_at": store.stored_at("pair", drive["id"], pair["t_s"]),
         "adjustment_runs": store.adjustment_runs(drive["id"]),
         "latest_adjustment": store.latest_adjustment(drive["id"]),
+        "latest_mount_calibration": store.latest_mount_calibration(drive["rig_id"]),
         "get_image": image,
         "get_pair": pair,
         "pair_of_image": store.pair_of_image(right),
