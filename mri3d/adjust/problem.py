@@ -153,6 +153,7 @@ class _Image:
     T_enu_from_cam: np.ndarray     # the direct pose
     covariance: np.ndarray         # the direct pose's covariance
     basename: str
+    source_path: str = ""
 
 
 def _direct_pose(store, image_id: int) -> tuple[np.ndarray, np.ndarray]:
@@ -178,7 +179,7 @@ def _image(store, image_id: int) -> _Image:
     T, cov = _direct_pose(store, image_id)
     return _Image(int(row["id"]), int(row["camera_id"]), np.array(row["K"], float), np.array(row["dist"], float),
                   (int(row["width_px"]), int(row["height_px"])), np.array(row["T_imu_from_cam"], float), T, cov,
-                  Path(str(row.get("source_path") or "")).name)
+                  Path(str(row.get("source_path") or "")).name, str(row.get("source_path") or ""))
 
 
 # ---------- the covariance split ----------------------------------------------------------------
@@ -502,19 +503,28 @@ def _keep_triangulated(T_enu_from_cam, Ks, exp, cam, uv, track, n_tracks, max_re
                          "tracks_start_residual": int(np.sum(gross))}
 
 
+def image_for_name(stored: list, name: str):
+    """The entry of ``stored`` ([(source path parts, value)]) whose source path ends with the parts of ``name``,
+    or None. A KITTI drive's left and right files share their basename (image_02/data/0000000007.png,
+    image_03/data/0000000007.png), so a name that fits two stored images is refused, not tied to one of them."""
+    parts = Path(name).parts
+    hits = [v for sp, v in stored if len(sp) >= len(parts) and sp[len(sp) - len(parts):] == parts]
+    if len(hits) > 1:
+        raise InputError(f"image {name!r} names {len(hits)} of the drive's images; give more of its path "
+                         f"(e.g. image_02/data/{Path(name).name})", "gcp_file")
+    return hits[0] if hits else None
+
+
 def _control_tracks(store, gcp_file, check_names, images, image_ids, T_enu_from_cam, Ks, stats) -> dict:
-    """Control / check point observations in the drive's images (by source-path basename)."""
+    """Control / check point observations in the drive's images (by the trailing parts of the source path)."""
     crs, by_image = read_control_points(gcp_file)
-    where = {}
-    for k, ims in enumerate(images):
-        for c, im in enumerate(ims):
-            if im.basename:
-                where[im.basename] = (k, c, im)
+    stored = [(Path(im.source_path).parts, (k, c, im)) for k, ims in enumerate(images)
+              for c, im in enumerate(ims) if im.source_path]
     obs: dict[str, list] = {}
     xyz_of: dict[str, np.ndarray] = {}
     unmatched = 0
     for name, points in by_image.items():
-        hit = where.get(Path(name).name)
+        hit = image_for_name(stored, name)
         if hit is None:
             unmatched += len(points)
             continue

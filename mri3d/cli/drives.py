@@ -42,15 +42,22 @@ def _print_report(report, as_json: bool) -> None:
 @click.option("--features/--no-features", default=True, show_default=True,
               help="Store SIFT features, landmarks and retrieval vectors with each pair (relocalisation); "
                    "without, `mri3d index` adds them later.")
+@click.option("--sigma-lever-arm-m", default=0.02, show_default=True, type=click.FloatRange(min=0.0),
+              help="1-sigma of the calibration's lever arms (each IMU axis), metres.")
+@click.option("--sigma-boresight-deg", default=0.1, show_default=True, type=click.FloatRange(min=0.0),
+              help="1-sigma of the calibration's boresight (each IMU axis), degrees; the prior of "
+                   "`mri3d adjust --calibrate boresight`.")
 @click.option("--json", "as_json", is_flag=True, help="Print the report as JSON.")
 @reports_errors
-def ingest_kitti(drive_dir, db_path, gray, geoid_grid, height_datum, project, max_gap_s, features, as_json):
+def ingest_kitti(drive_dir, db_path, gray, geoid_grid, height_datum, project, max_gap_s, features,
+                 sigma_lever_arm_m, sigma_boresight_deg, as_json):
     """Ingest a KITTI raw *_sync DRIVE_DIR (its date folder holds the calib files)."""
     from mri3d.ingest.drive import ingest as run_ingest
     from mri3d.ingest.kitti import kitti_source
     from mri3d.pose.trajectory import Gates
 
-    source = kitti_source(drive_dir, gray=gray, geoid_grid=geoid_grid, height_datum=height_datum)
+    source = kitti_source(drive_dir, gray=gray, geoid_grid=geoid_grid, height_datum=height_datum,
+                          sigma_lever_arm_m=sigma_lever_arm_m, sigma_boresight_deg=sigma_boresight_deg)
     with open_store(db_path, create=True) as store:
         report = run_ingest(store, source, project, Gates(max_gap_s=max_gap_s), progress=not as_json,
                             features=features)

@@ -289,3 +289,23 @@ def test_a_drive_stored_without_features_is_refused(tmp_path):
         assert ingest(s, load_manifest(path), features=False).stored == 3
         with pytest.raises(InputError, match="run `mri3d index`"):
             build_problem(s, DRIVE)
+
+
+def test_control_points_are_tied_to_images_by_their_path_not_only_the_basename():
+    """A KITTI drive's left and right files share their basename: a gcp line must name the camera's folder."""
+    from pathlib import Path
+
+    from mri3d.adjust.problem import image_for_name
+
+    paths = ["/d/2011_09_26_drive_0001_sync/image_02/data/0000000005.png",
+             "/d/2011_09_26_drive_0001_sync/image_03/data/0000000005.png",
+             "/d/2011_09_26_drive_0001_sync/image_02/data/0000000006.png"]
+    stored = [(Path(paths[0]).parts, ("left", 5)), (Path(paths[1]).parts, ("right", 5)), (Path(paths[2]).parts, ("left", 6))]
+    assert image_for_name(stored, "image_02/data/0000000005.png") == ("left", 5)
+    assert image_for_name(stored, "image_03/data/0000000005.png") == ("right", 5)
+    assert image_for_name(stored, paths[1]) == ("right", 5)
+    assert image_for_name(stored, "0000000006.png") == ("left", 6)          # unique: a basename is enough
+    assert image_for_name(stored, "image_03/data/0000000006.png") is None
+    assert image_for_name(stored, "data/0000000005.png.bak") is None
+    with pytest.raises(InputError, match="names 2 of the drive's images"):
+        image_for_name(stored, "0000000005.png")
