@@ -23,6 +23,7 @@ demo-data: $(BIN)/mri3d
 	$(BIN)/mri3d map --db $(DB) --out $(dir $(DB))track.png
 
 demo: demo-data
+	@echo "mri3d: the measuring page is at http://127.0.0.1:$(PORT)/ (open /?pair=1 for a pair)"
 	$(BIN)/mri3d serve --db $(DB) --host 127.0.0.1 --port $(PORT)
 
 test: $(BIN)/mri3d

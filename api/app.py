@@ -19,7 +19,7 @@ from flask import current_app, request, send_file, url_for
 from marshmallow import RAISE
 
 from mri3d import catalog
-from mri3d.api import audit_views, measure_views, problems, relocalize_views, terrain_views
+from mri3d.api import audit_views, measure_views, problems, relocalize_views, terrain_views, web_views
 from mri3d.api.context import close_store, get_store, stored_id
 from mri3d.api.schemas import CrsQuery, Health, Image, ImagePage, Pair, PairPage, PairsQuery, Problem
 from mri3d.errors import StorageError
@@ -173,6 +173,7 @@ def create_app(test_config: dict | None = None) -> APIFlask:
     app.register_blueprint(audit_views.bp)
     app.register_blueprint(terrain_views.bp)
     app.register_blueprint(relocalize_views.bp)
+    app.register_blueprint(web_views.bp)
     app.teardown_appcontext(close_store)
     problems.register(app)
     return app

@@ -91,7 +91,7 @@ def test_unknown_ids_are_404_naming_the_field(client, url, field):
     assert body["type"] == "urn:mri3d:problem:not-found"
 
 
-@pytest.mark.parametrize("url", ["/", "/nope", "/api/v1", "/api/v1/pair", "/api/v1/pairs/abc", "/api/v1/pairs/-1",
+@pytest.mark.parametrize("url", ["/nope", "/web/nope.js", "/web/../pyproject.toml", "/api/v1", "/api/v1/pair", "/api/v1/pairs/abc", "/api/v1/pairs/-1",
                                  "/api/v2/pairs", "/static/x.css"])
 def test_unknown_routes_are_404(client, url):
     body = assert_problem(client.get(url), 404)

@@ -1,0 +1,168 @@
+"""The measuring page in a real browser: `mri3d serve` as a subprocess on the bundled Karlsruhe sample, driven by
+Debian's /usr/bin/chromium through Playwright for Python (its own browser download is never used).
+
+Each page records every request it makes (all must go to the server's own origin; others are aborted and
+reported) and every console error and uncaught exception (there must be none, bar the ones a test expects).
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import socket
+import subprocess
+import sys
+import time
+import urllib.error
+import urllib.request
+from dataclasses import dataclass, field
+from pathlib import Path
+from urllib.parse import urlsplit
+
+import pytest
+
+from .browser import CHROMIUM, CHROMIUM_ARGS, browser_missing
+
+SERVER_START_S = 60
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@dataclass
+class Server:
+    base: str  # http://127.0.0.1:PORT
+    db: Path
+
+    def get(self, path: str):
+        with urllib.request.urlopen(self.base + path, timeout=30) as r:
+            return json.load(r)
+
+    def get_bytes(self, path: str) -> bytes:
+        with urllib.request.urlopen(self.base + path, timeout=30) as r:
+            return r.read()
+
+    def post(self, path: str, body: dict) -> tuple[int, dict]:
+        req = urllib.request.Request(self.base + path, data=json.dumps(body).encode(), method="POST",
+                                     headers={"Content-Type": "application/json"})
+        try:
+            with urllib.request.urlopen(req, timeout=60) as r:
+                return r.status, json.load(r)
+        except urllib.error.HTTPError as err:
+            return err.code, json.load(err)
+
+
+@pytest.fixture(scope="session")
+def web_server(karlsruhe_db):
+    """`mri3d serve` on the Karlsruhe database, on a free port; up once /api/v1/health answers."""
+    port = free_port()
+    mri3d = Path(sys.executable).with_name("mri3d")
+    cmd = [str(mri3d)] if mri3d.exists() else [sys.executable, "-c", "from mri3d.cli import main; main()"]
+    log = karlsruhe_db.parent / "serve.log"
+    with open(log, "wb") as out:
+        proc = subprocess.Popen(cmd + ["serve", "--db", str(karlsruhe_db), "--host", "127.0.0.1", "--port", str(port)],
+                                stdout=out, stderr=subprocess.STDOUT)
+    base = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + SERVER_START_S
+        while True:
+            if proc.poll() is not None:
+                pytest.fail(f"mri3d serve exited with {proc.returncode}: {log.read_text()[-2000:]}")
+            try:
+                with urllib.request.urlopen(f"{base}/api/v1/health", timeout=1) as r:
+                    if json.load(r)["status"] == "ok":
+                        break
+            except (urllib.error.URLError, ConnectionError, TimeoutError):
+                pass
+            if time.monotonic() > deadline:
+                pytest.fail(f"mri3d serve did not answer /api/v1/health within {SERVER_START_S} s")
+            time.sleep(0.1)
+        yield Server(base, karlsruhe_db)
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+@pytest.fixture(scope="session")
+def browser():
+    reason = browser_missing()
+    if reason:
+        pytest.skip(reason)
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS)
+        yield b
+        b.close()
+
+
+@dataclass
+class Tab:
+    """A page with its record of foreign requests and console errors."""
+
+    page: object
+    base: str
+    foreign: list = field(default_factory=list)
+    errors: list = field(default_factory=list)
+    allowed: list = field(default_factory=list)  # regexes of console errors a test expects
+
+    def allow_console(self, pattern: str) -> None:
+        self.allowed.append(re.compile(pattern))
+
+    def unexpected_errors(self) -> list:
+        return [e for e in self.errors if not any(p.search(e) for p in self.allowed)]
+
+    def open(self, path: str = "/"):
+        self.page.goto(self.base + path)
+        self.page.wait_for_selector("body[data-ready=true]", timeout=30_000)
+        return self.page
+
+
+def make_tab(browser, server: Server, viewport: dict) -> tuple[object, Tab]:
+    context = browser.new_context(viewport=viewport, device_scale_factor=1)
+    page = context.new_page()
+    tab = Tab(page, server.base)
+    origin = urlsplit(server.base)[:2]
+
+    def route(r):
+        url = r.request.url
+        if urlsplit(url)[:2] == origin:
+            r.continue_()
+        else:
+            tab.foreign.append(url)
+            r.abort()
+
+    context.route("**/*", route)
+    page.on("console", lambda m: tab.errors.append(f"console {m.type}: {m.text}") if m.type == "error" else None)
+    page.on("pageerror", lambda exc: tab.errors.append(f"page error: {exc}"))
+    page.on("requestfailed", lambda req: None if req.url in tab.foreign else
+            tab.errors.append(f"request failed: {req.url} {req.failure}"))
+    return context, tab
+
+
+def close_tab(context, tab: Tab) -> None:
+    context.close()
+    assert tab.foreign == [], f"requests to other origins: {tab.foreign}"
+    assert tab.unexpected_errors() == [], tab.unexpected_errors()
+
+
+@pytest.fixture
+def tab(browser, web_server):
+    """A 1280x800 page on the server; after the test: no foreign request, no console error."""
+    context, t = make_tab(browser, web_server, {"width": 1280, "height": 800})
+    yield t
+    close_tab(context, t)
+
+
+@pytest.fixture
+def phone_tab(browser, web_server):
+    context, t = make_tab(browser, web_server, {"width": 390, "height": 844})
+    yield t
+    close_tab(context, t)
