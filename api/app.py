@@ -119,7 +119,10 @@ def get_image(image_id: int, query):
 @bp.doc(summary="List stored images", responses={404: "Unknown drive"}, description="""\
 Every stored image (of a pair or not), filtered and paginated exactly like
 `GET /pairs`: a circle (`near` + `radius_m`), a box (`bbox`, lon/lat order), a
-drive. The position is the camera's projection centre.""")
+drive. The position is the camera's projection centre. Each item also has
+what a map needs to draw the camera without one request per image: the pose's
+source (`direct`, `imported`, `resection`, `adjusted`), the yaw of the
+optical axis, the ENU position sigmas and the east/north covariance block.""")
 def list_images(query):
     return listing(catalog.list_images, query)
 

@@ -228,6 +228,21 @@ class ImageSummary(Schema):
     lat_deg = fields.Float(metadata={"description": "Camera latitude, degrees (WGS 84)."})
     lon_deg = fields.Float(metadata={"description": "Camera longitude, degrees (WGS 84)."})
     distance_m = fields.Float(metadata={"description": "Geodesic distance from `near`, metres; only with `near`."})
+    drive = fields.String(metadata={"description": "The drive's name.", "example": "2010_03_09_drive_0023"})
+    pose_source = fields.String(metadata={
+        "description": "How the current pose was obtained: `direct` (GNSS/INS), `imported` (a manifest's poses), "
+                       "`resection` or `adjusted` (after `mri3d adjust`), as in `GET /images/{image_id}`.",
+        "example": "direct"})
+    yaw_deg = fields.Float(metadata={
+        "description": "Yaw of the optical axis, degrees: 0 = looking east, positive counter-clockwise "
+                       "(`attitude_deg.yaw` of `GET /images/{image_id}`).", "example": -4.397})
+    sigma_enu_m = fields.List(fields.Float(), metadata={
+        "description": "Position sigmas east, north, up, metres (`sigma.enu_m` of `GET /images/{image_id}`).",
+        "example": [0.05, 0.05, 0.1]})
+    covariance_en_m2 = fields.List(fields.List(fields.Float()), metadata={
+        "description": "Horizontal position covariance [[ee, en], [ne, nn]], square metres: the east/north "
+                       "block of the 6x6 ENU pose covariance (a map's error ellipse).",
+        "example": [[0.0025, 0.0], [0.0, 0.0025]]})
 
 
 class Page(Schema):

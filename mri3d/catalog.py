@@ -221,6 +221,22 @@ def list_pairs(store: Store, q: PairQuery) -> dict:
 
 
 def list_images(store: Store, q: PairQuery) -> dict:
-    """Images (of pairs or not) matching the query, paginated, like :func:`list_pairs`."""
+    """Images (of pairs or not) matching the query, paginated, like :func:`list_pairs`.
+
+    Each item also carries what a map needs to draw the camera without asking for it alone: the drive's name,
+    the pose's source, the yaw of the optical axis (``attitude_deg``'s yaw: 0 = looking east, counter-clockwise,
+    degrees), the position's ENU sigmas (m) and its horizontal covariance (east, north; m^2), all from the
+    current pose as :func:`image_json` gives it.
+    """
     rows = _spatial_rows(store, q, store.image_ids)
-    return _page(rows, q, ("id", "drive_id", "camera", "pair_id", "t_s", "lat_deg", "lon_deg", "distance_m"))
+    page = _page(rows, q, ("id", "drive_id", "camera", "pair_id", "t_s", "lat_deg", "lon_deg", "distance_m"))
+    for item in page["items"]:
+        row = store.get_image(item["id"])
+        R_enu_from_cam = np.array(row["T_enu_from_cam"], float)[:3, :3]
+        cov = np.array(row["pose_covariance"], float)
+        item["drive"] = row["drive_name"]
+        item["pose_source"] = row["pose_source"]
+        item["yaw_deg"] = attitude_deg(R_enu_from_cam)["yaw"]
+        item["sigma_enu_m"] = np.sqrt(np.diag(cov)[:3]).tolist()
+        item["covariance_en_m2"] = cov[:2, :2].tolist()
+    return page

@@ -130,7 +130,7 @@
     observations: [], // n-ray: {image_id, px, pair_id, side}
     marks: [], // this session's measured points: {pair_id, left_px, right_px}
     last: null, // the last point answer shown: {left_px, right_px}
-    cameraMarkers: new Map(), // pair id -> circle marker
+    cameraMarkers: new Map(), // pair id -> {marker: its circle marker, colors: its pose source's colours}
   };
 
   async function loadImages() {
@@ -145,13 +145,10 @@
     return all;
   }
 
-  async function pool(items, n, fn) {
-    let next = 0;
-    const worker = async () => { while (next < items.length) { const i = next++; await fn(items[i], i); } };
-    await Promise.all(Array.from({ length: Math.min(n, items.length) }, worker));
-  }
-
-  const MAX_CAMERA_DETAILS = 500;
+  /** Map colours of a camera by the source of its pose: adjusted (after `mri3d adjust`) against the rest. */
+  const POSE_COLORS = { adjusted: { color: "#00441b", fillColor: "#41ab5d", ellipse: "#238b45" },
+    other: { color: "#08306b", fillColor: "#6baed6", ellipse: "#2166ac" } };
+  const poseColors = (source) => POSE_COLORS[source === "adjusted" ? "adjusted" : "other"];
 
   async function drawDrives() {
     const images = await loadImages();
@@ -160,7 +157,7 @@
     for (const im of images) {
       if (!byDrive.has(im.drive_id)) byDrive.set(im.drive_id, []);
       byDrive.get(im.drive_id).push(im);
-      if (!state.drives.has(im.drive_id)) state.drives.set(im.drive_id, { id: im.drive_id, name: `drive ${im.drive_id}` });
+      if (!state.drives.has(im.drive_id)) state.drives.set(im.drive_id, { id: im.drive_id, name: im.drive || `drive ${im.drive_id}` });
     }
     const bounds = [];
     for (const [driveId, list] of byDrive) {
@@ -169,46 +166,66 @@
       const line = lefts.map((im) => [im.lat_deg, im.lon_deg]);
       bounds.push(...line);
       L.polyline(line, { color: "#2166ac", weight: 3, opacity: 0.8, className: "mri3d-track" })
-        .bindTooltip(`drive ${driveId}`).addTo(layers.tracks);
+        .bindTooltip(state.drives.get(driveId).name).addTo(layers.tracks);
     }
+    // Every left camera with its heading and 1-sigma ellipse, all from the listing (no request per image).
     const lefts = images.filter((im) => im.camera !== "right" && im.lat_deg !== null);
+    const sources = new Set();
     for (const im of lefts) {
-      const m = L.circleMarker([im.lat_deg, im.lon_deg], { radius: 4, color: "#08306b", weight: 1, fillColor: "#6baed6",
-        fillOpacity: 0.9, className: "mri3d-camera", bubblingMouseEvents: false })
-        .bindTooltip(`pair ${im.pair_id ?? "–"} · image ${im.id}`).addTo(layers.cameras);
+      const source = im.pose_source || "unknown", c = poseColors(source);
+      sources.add(source);
+      if (im.covariance_en_m2 && im.yaw_deg !== undefined && im.yaw_deg !== null) {
+        const yaw = im.yaw_deg * Math.PI / 180;
+        drawCameraEN(im.lat_deg, im.lon_deg, [Math.cos(yaw), Math.sin(yaw)], im.covariance_en_m2, c.ellipse,
+          layers.ellipses, `mri3d-camera-ellipse mri3d-pose-${source}`);
+      }
+      const m = L.circleMarker([im.lat_deg, im.lon_deg], { radius: 4, color: c.color, weight: 1, fillColor: c.fillColor,
+        fillOpacity: 0.9, className: `mri3d-camera mri3d-pose-${source}`, bubblingMouseEvents: false })
+        .bindTooltip(`pair ${im.pair_id ?? "–"} · image ${im.id} · ${source} pose`).addTo(layers.cameras);
       if (im.pair_id) {
         m.on("click", () => openPair(im.pair_id));
-        state.cameraMarkers.set(im.pair_id, m);
+        state.cameraMarkers.set(im.pair_id, { marker: m, colors: c });
       }
     }
     if (bounds.length) map.fitBounds(L.latLngBounds(bounds).pad(0.1), { maxZoom: 21 });
+    highlightCurrentCamera();
     fillDriveSelects();
-    setStatus(`${images.length} images, ${byDrive.size} drive(s)`);
-    // Heading and 1-sigma ellipse of each camera need its pose (one request each, a few at a time).
-    const detailed = lefts.slice(0, MAX_CAMERA_DETAILS);
-    await pool(detailed, 6, async (im) => {
-      const r = await getJSON(`/api/v1/images/${im.id}`);
-      if (!r.ok) return;
-      const j = r.body;
-      if (j.drive) { state.drives.get(im.drive_id).name = j.drive; }
-      drawCamera(j.position.lat_deg, j.position.lon_deg, j.R_enu_from_cam, j.covariance.matrix, "#2166ac", layers.ellipses,
-        "mri3d-camera-ellipse");
-    });
-    fillDriveSelects();
-    mapEl.dataset.cameras = String(detailed.length);
+    poseLegend(sources);
+    mapEl.dataset.cameras = String(lefts.length);
     mapEl.dataset.ready = "true";
-    setStatus(`${images.length} images, ${byDrive.size} drive(s)` +
-      (lefts.length > detailed.length ? ` (headings and ellipses for the first ${detailed.length} cameras)` : ""));
+    setStatus(`${images.length} images, ${byDrive.size} drive(s)`);
+  }
+
+  /** The legend's line on pose sources: how many cameras have adjusted poses and how they are drawn. */
+  function poseLegend(sources) {
+    const box = $("[data-role=pose-legend]");
+    const adjusted = state.images.filter((im) => im.camera !== "right" && im.pose_source === "adjusted").length;
+    const others = [...sources].filter((s) => s !== "adjusted").sort();
+    box.dataset.sources = [...sources].sort().join(",");
+    box.dataset.adjusted = String(adjusted);
+    box.replaceChildren(
+      swatch(POSE_COLORS.other), document.createTextNode(` ${others.length ? others.join(" / ") : "direct"} pose   `),
+      swatch(POSE_COLORS.adjusted), document.createTextNode(` adjusted pose (after mri3d adjust): ${adjusted} camera(s)`));
+  }
+  function swatch(c) {
+    const s = document.createElement("span");
+    s.className = "swatch"; s.style.background = c.fillColor; s.style.borderColor = c.color;
+    return s;
   }
 
   /** A camera (or relocalised photo) on the map: 1-sigma ellipse and a heading tick of max(5 m, 2 sigma). */
   function drawCamera(lat, lon, R, cov, color, layer, className) {
+    drawCameraEN(lat, lon, heading(R), cov, color, layer, className);
+  }
+  /** The same from a horizontal viewing direction (unit east, north) and a covariance whose first 2x2 block is
+   * east/north (m^2). A className of several classes gets "-heading" on its first for the tick. */
+  function drawCameraEN(lat, lon, [e, n], cov, color, layer, className) {
     const C = [[cov[0][0], cov[0][1]], [cov[1][0], cov[1][1]]];
     L.polygon(ellipseRing(lat, lon, C), { color, weight: 1, fillOpacity: 0.08, className, interactive: false }).addTo(layer);
-    const [e, n] = heading(R);
     const len = Math.max(5, 2 * Math.sqrt(Math.max(C[0][0], C[1][1])));
-    L.polyline([[lat, lon], offset(lat, lon, e * len, n * len)], { color, weight: 2, className: `${className}-heading`,
-      interactive: false }).addTo(layer);
+    const [first, ...rest] = className.split(" ");
+    L.polyline([[lat, lon], offset(lat, lon, e * len, n * len)], { color, weight: 2,
+      className: [`${first}-heading`, ...rest].join(" "), interactive: false }).addTo(layer);
   }
 
   function fillDriveSelects() {
@@ -487,6 +504,28 @@
   // ---- the pair view ---------------------------------------------------------------------------------------
 
   let openToken = 0;
+  /** The open pair's camera on the map in orange and larger, the others in their pose source's colour (called when
+   * a pair opens and when the cameras are drawn, whichever comes last). */
+  function highlightCurrentCamera() {
+    const current = state.pair ? state.pair.id : null;
+    for (const [pid, { marker, colors }] of state.cameraMarkers) {
+      marker.setStyle(pid === current ? { fillColor: "#e66100", radius: 7 } : { fillColor: colors.fillColor, radius: 4 });
+    }
+  }
+
+  /** The pair header's pose source: "adjusted" (after mri3d adjust) is marked like its cameras on the map. */
+  function showPoseSource(pair) {
+    const el = $("[data-role=pair-pose-source]");
+    const l = pair.left.pose_source, r = pair.right.pose_source;
+    const source = l === r ? l : `${l} / ${r}`;
+    el.hidden = false;
+    el.dataset.poseSource = source;
+    el.className = `pose-source ${l === "adjusted" && r === "adjusted" ? "pose-adjusted" : l === "adjusted" || r === "adjusted" ? "pose-mixed" : "pose-other"}`;
+    el.textContent = `${source} poses`;
+    el.title = l === "adjusted" || r === "adjusted" ? "poses from the drive's bundle adjustment (mri3d adjust)"
+      : "poses as ingested (not adjusted)";
+  }
+
   async function openPair(id) {
     setStatus(`opening pair ${id}…`);
     const asked = ++openToken;
@@ -497,13 +536,14 @@
     state.pair = pair; state.F = fundamental(pair); state.pending = null; state.last = null;
     $("[data-role=pair-title]").textContent = `pair ${pair.id} · ${pair.drive} · frame ${pair.frame} · ` +
       `baseline ${fmt(pair.baseline_m, 3)} m`;
+    showPoseSource(pair);
     $("[data-role=pair-audit]").disabled = false;
     const crs = $("[data-role=crs]");
     if (!crs.value) crs.value = utmEpsg(pair.left.position.lat_deg, pair.left.position.lon_deg);
     const url = new URL(location.href);
     url.searchParams.set("pair", String(pair.id));
     history.replaceState(null, "", url.pathname + url.search);
-    for (const [pid, m] of state.cameraMarkers) m.setStyle(pid === pair.id ? { fillColor: "#e66100", radius: 7 } : { fillColor: "#6baed6", radius: 4 });
+    highlightCurrentCamera();
     markCurrentPair();
     const views = $("[data-role=pair-view]");
     views.dataset.pairId = String(pair.id); views.dataset.ready = "false";
@@ -859,6 +899,7 @@
       ["median PDOP by range", Object.entries(s.pdop_median_by_range_m).map(([k, v]) => `${k} m: ${fmt(v, 2)}`).join(", ")],
     ]));
     drawAuditChart(a);
+    showAdjustment(a.adjustment);
     const failing = $("[data-role=audit-failing]");
     const byId = new Map(a.pairs.map((p) => [p.pair_id, p]));
     failing.replaceChildren(...a.failing_pairs.map((f) => {
@@ -874,6 +915,51 @@
       L.circleMarker([p.position.lat_deg, p.position.lon_deg], { radius: 3, weight: 0, fillOpacity: 1, fillColor: bad ? "#c0392b" : "#1a9850",
         className: "mri3d-audit", interactive: false }).addTo(layers.audit);
     }
+  }
+
+  /** The drive's latest adjustment run (mri3d adjust), as GET /audit/drives/<id> gives it under `adjustment`. */
+  function showAdjustment(adj) {
+    const box = $("[data-role=audit-adjustment]");
+    box.dataset.runId = adj ? String(adj.run_id) : "";
+    if (!adj) {
+      box.replaceChildren(el("h3", { text: "Adjustment" }), el("p", { class: "note",
+        text: "The drive has not been adjusted (mri3d adjust): its poses are the direct ones." }));
+      return;
+    }
+    const rep = adj.report, res = rep.image_residuals_px, yp = rep.y_parallax_px, pc = rep.pose_corrections;
+    const ba = (d, key, digits = 3) => (d && d.before && d.after ? `${fmt(d.before[key], digits)} → ${fmt(d.after[key], digits)}` : "–");
+    const opts = Object.entries(adj.options || {}).filter(([, v]) => v !== null && !(Array.isArray(v) && !v.length))
+      .map(([k, v]) => `${k}=${Array.isArray(v) ? v.join(",") : v}`).join(", ");
+    const rows = [
+      ["run", `${adj.run_id} (${adj.created_at}), ${adj.applied ? "applied" : "report only"}`],
+      ["options", opts || "–"],
+      ["exposures / observations / landmarks", `${rep.exposures} / ${rep.observations} (${rep.inlier_observations} inliers) / ${rep.landmarks}`],
+      ["image residual RMS, before → after", `${ba(res, "rms")} px`],
+      ["image residual median, before → after", `${ba(res, "median")} px`],
+      ["y-parallax RMS, before → after", `${ba(yp, "rms")} px`],
+      ["pose correction, position: median / max", pc && pc.position_m ? `${fmt(pc.position_m.median, 3)} / ${fmt(pc.position_m.max, 3)} m` : "–"],
+      ["pose correction, rotation: median / max", pc && pc.rotation_deg ? `${fmt(pc.rotation_deg.median, 4)} / ${fmt(pc.rotation_deg.max, 4)}°` : "–"],
+      ["iterations, σ0", `${rep.iterations}, ${fmt(rep.sigma0, 3)}`],
+    ];
+    if (rep.refused) rows.push(["refused", String(rep.refused.reason ?? JSON.stringify(rep.refused))]);
+    const parts = [el("h3", { text: "Adjustment" }), table(rows)];
+    const comp = [];
+    const add = (block, pos, att, sp, sa, frame) => {
+      if (!block) return;
+      const vals = [...block[pos], ...block[att]], sig = [...block[sp], ...block[sa]];
+      block.components.forEach((name, i) => comp.push(el("tr", { "data-component": name },
+        el("th", { text: name }), el("td", { class: "num", text: fmt(vals[i], i < 3 ? 4 : 5) }),
+        el("td", { class: "num", text: fmt(sig[i], i < 3 ? 4 : 5) }), el("td", { text: i < 3 ? "m" : "°" }),
+        el("td", { text: block.determined && block.determined[name] ? "yes" : "no" }), el("td", { text: frame }))));
+    };
+    add(rep.bias, "position_m", "attitude_deg", "sigma_position_m", "sigma_attitude_deg", "ENU");
+    add(rep.mount, "lever_arm_m", "boresight_deg", "sigma_lever_arm_m", "sigma_boresight_deg", "IMU");
+    if (comp.length) {
+      parts.push(el("p", { class: "note", text: "Navigation bias (ENU) and mount correction (IMU axes), with 1σ:" }),
+        el("table", { "data-role": "adjustment-components" }, el("tr", {}, ...["component", "estimate", "1σ", "unit", "determined", "axes"]
+          .map((t) => el("th", { text: t }))), ...comp));
+    }
+    box.replaceChildren(...parts);
   }
 
   function drawAuditChart(a) {

@@ -1,4 +1,5 @@
-"""The measuring page in a real browser: `mri3d serve` as a subprocess on the bundled Karlsruhe sample, driven by
+"""The measuring page in a real browser: `mri3d serve` as a subprocess on the bundled Karlsruhe sample (and on
+fixtures/reloc_synthetic's rendered drive with exact truth, and on an adjusted copy of Karlsruhe), driven by
 Debian's /usr/bin/chromium through Playwright for Python (its own browser download is never used).
 
 Each page records every request it makes (all must go to the server's own origin; others are aborted and
@@ -7,9 +8,12 @@ reported) and every console error and uncaught exception (there must be none, ba
 
 from __future__ import annotations
 
+import contextlib
 import json
 import re
+import shutil
 import socket
+import sqlite3
 import subprocess
 import sys
 import time
@@ -24,6 +28,7 @@ import pytest
 from .browser import CHROMIUM, CHROMIUM_ARGS, browser_missing
 
 SERVER_START_S = 60
+SYNTHETIC = Path(__file__).resolve().parents[2] / "fixtures" / "reloc_synthetic"
 
 
 def free_port() -> int:
@@ -55,15 +60,15 @@ class Server:
             return err.code, json.load(err)
 
 
-@pytest.fixture(scope="session")
-def web_server(karlsruhe_db):
-    """`mri3d serve` on the Karlsruhe database, on a free port; up once /api/v1/health answers."""
+@contextlib.contextmanager
+def serving(db: Path):
+    """`mri3d serve` on ``db``, on a free port; up once /api/v1/health answers; stopped by its handle after."""
     port = free_port()
     mri3d = Path(sys.executable).with_name("mri3d")
     cmd = [str(mri3d)] if mri3d.exists() else [sys.executable, "-c", "from mri3d.cli import main; main()"]
-    log = karlsruhe_db.parent / "serve.log"
+    log = db.parent / "serve.log"
     with open(log, "wb") as out:
-        proc = subprocess.Popen(cmd + ["serve", "--db", str(karlsruhe_db), "--host", "127.0.0.1", "--port", str(port)],
+        proc = subprocess.Popen(cmd + ["serve", "--db", str(db), "--host", "127.0.0.1", "--port", str(port)],
                                 stdout=out, stderr=subprocess.STDOUT)
     base = f"http://127.0.0.1:{port}"
     try:
@@ -79,8 +84,8 @@ def web_server(karlsruhe_db):
                 pass
             if time.monotonic() > deadline:
                 pytest.fail(f"mri3d serve did not answer /api/v1/health within {SERVER_START_S} s")
-            time.sleep(0.1)
-        yield Server(base, karlsruhe_db)
+            time.sleep(0.1)  # polling the health check, not waiting for a fixed time
+        yield Server(base, db)
     finally:
         proc.terminate()
         try:
@@ -88,6 +93,69 @@ def web_server(karlsruhe_db):
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
+
+
+@pytest.fixture(scope="session")
+def web_server(karlsruhe_db):
+    """`mri3d serve` on the Karlsruhe database."""
+    with serving(karlsruhe_db) as server:
+        yield server
+
+
+@pytest.fixture(scope="session")
+def synthetic_drive(tmp_path_factory):
+    """fixtures/reloc_synthetic's five rendered pairs stored with their exact poses: (database path, truth.json
+    dict, the rendered scene (tests.synthetic.scene.Scene) for the exact point seen at any pixel)."""
+    import numpy as np
+
+    from mri3d.db.store import Store
+    from mri3d.ingest.drive import ingest
+    from mri3d.ingest.manifest import load_manifest
+    from tests.synthetic import far_drive
+    from tests.synthetic.make_reloc_fixture import SEED
+
+    truth = json.loads((SYNTHETIC / "truth.json").read_text())
+    tmp = tmp_path_factory.mktemp("synthetic")
+    pairs = [(SYNTHETIC / p["left"], SYNTHETIC / p["right"], np.array(p["T_enu_from_left"])) for p in truth["pairs"]]
+    manifest = tmp / "manifest.json"
+    manifest.write_text(json.dumps(far_drive.manifest("synthetic-street", np.array(truth["K"]), truth["size_px"],
+                                                      pairs)))
+    db = tmp / "synthetic.sqlite"
+    with Store(db) as store:
+        assert ingest(store, load_manifest(manifest)).stored == len(pairs)
+    assert truth["seed"] == SEED
+    return db, truth, far_drive.street(SEED)
+
+
+@pytest.fixture(scope="session")
+def synthetic_server(synthetic_drive):
+    with serving(synthetic_drive[0]) as server:
+        yield server
+
+
+@pytest.fixture(scope="session")
+def adjusted_db(karlsruhe_db, tmp_path_factory):
+    """A copy of the Karlsruhe database after `mri3d adjust` (a short window and few tracks, about 15 s): every
+    camera's pose is 'adjusted' and the drive has an adjustment run."""
+    from mri3d.adjust.service import adjust_stored_drive
+    from mri3d.db.store import Store
+
+    db = tmp_path_factory.mktemp("adjusted") / "adjusted.sqlite"
+    with contextlib.closing(sqlite3.connect(karlsruhe_db)) as src, contextlib.closing(sqlite3.connect(db)) as dst:
+        src.backup(dst)  # a consistent copy even while the Karlsruhe server has the database open
+    images = karlsruhe_db.with_name(karlsruhe_db.name + ".images")
+    if images.is_dir():
+        shutil.copytree(images, db.with_name(db.name + ".images"))
+    with Store(db) as store:
+        report = adjust_stored_drive(store, "1", window=1, max_tracks=200)
+    assert report["applied"] and report["refused"] is None, report.get("refused")
+    return db
+
+
+@pytest.fixture(scope="session")
+def adjusted_server(adjusted_db):
+    with serving(adjusted_db) as server:
+        yield server
 
 
 @pytest.fixture(scope="session")
@@ -164,5 +232,19 @@ def tab(browser, web_server):
 @pytest.fixture
 def phone_tab(browser, web_server):
     context, t = make_tab(browser, web_server, {"width": 390, "height": 844})
+    yield t
+    close_tab(context, t)
+
+
+@pytest.fixture
+def synthetic_tab(browser, synthetic_server):
+    context, t = make_tab(browser, synthetic_server, {"width": 1280, "height": 800})
+    yield t
+    close_tab(context, t)
+
+
+@pytest.fixture
+def adjusted_tab(browser, adjusted_server):
+    context, t = make_tab(browser, adjusted_server, {"width": 1280, "height": 800})
     yield t
     close_tab(context, t)

@@ -72,6 +72,12 @@ def test_map_shows_tracks_cameras_headings_and_ellipses(tab, web_server):
     assert m.locator("path.mri3d-camera").count() == n_left == 10
     assert m.locator("path.mri3d-camera-ellipse").count() == n_left
     assert m.locator("path.mri3d-camera-ellipse-heading").count() == n_left
+    # every pose is direct (GNSS/INS): drawn as such, and the legend says no camera is adjusted
+    assert m.locator("path.mri3d-camera.mri3d-pose-direct").count() == n_left
+    assert m.locator("path.mri3d-pose-adjusted").count() == 0
+    legend = page.locator("[data-role=pose-legend]")
+    assert legend.get_attribute("data-sources") == "direct" and legend.get_attribute("data-adjusted") == "0"
+    assert "adjusted pose" in legend.inner_text()
     track = m.locator("path.mri3d-track").bounding_box()
     box = m.bounding_box()
     assert track["width"] > 0.3 * box["width"]  # fitted to the drive
@@ -197,6 +203,8 @@ def test_a_click_measures_the_point_like_the_api(tab, web_server):
     scale = view_of(page, "left-image")["scale"]
     assert request["pair_id"] == PAIR and request["crs"] == page.input_value("[data-role=crs]") == "EPSG:32632"
     assert request["left_px"] == pytest.approx([u, v], abs=max(1.0 / scale, 0.5))
+    # the pair header names the pose source
+    assert page.locator("[data-role=pair-pose-source]").get_attribute("data-pose-source") == "direct"
     # the same request made directly gives the same answer
     status, direct = web_server.post("/api/v1/measure/point", request)
     assert status == 200 and answer == direct
@@ -387,6 +395,7 @@ def test_audit_view_draws_y_parallax_and_dop_along_the_track(tab, web_server):
     assert "10: 10 passing, 0 failing" in page.inner_text("[data-role=audit-summary]")
     assert "no pair fails" in page.inner_text("[data-role=audit-failing]")
     assert page.locator("[data-role=map] path.mri3d-audit").count() == 10
+    assert "not been adjusted" in page.inner_text("[data-role=audit-adjustment]")  # no mri3d adjust run yet
     page.evaluate("""() => {
         const side = document.querySelector('.side'), out = document.querySelector('[data-role=audit-summary]');
         side.scrollTop += out.getBoundingClientRect().top - document.querySelector('.map-wrap').getBoundingClientRect().bottom - 30;

@@ -81,3 +81,32 @@ def test_the_vendored_files_are_recorded():
     for sha, name in re.findall(r"^([0-9a-f]{64})  (\S+)$", text, flags=re.MULTILINE):
         assert hashlib.sha256((WEB / "vendor" / name).read_bytes()).hexdigest() == sha, name
     assert (WEB / "vendor" / "leaflet-1.9.4" / "LICENSE").exists()
+
+
+def test_the_images_listing_has_what_the_map_draws_equal_to_each_image(karlsruhe_db):
+    """GET /images gives each camera's drive name, pose source, yaw of the optical axis, ENU sigmas and east/north
+    covariance: the same values as GET /images/<id> (so the page needs no request per camera)."""
+    import numpy as np
+
+    client = create_app({"DB_PATH": str(karlsruhe_db), "TESTING": True}).test_client()
+    listing = client.get("/api/v1/images?limit=1000").get_json()
+    assert listing["total"] == len(listing["items"]) == 20
+    for item in listing["items"]:
+        image = client.get(f"/api/v1/images/{item['id']}").get_json()
+        assert item["drive"] == image["drive"]
+        assert item["pose_source"] == image["pose_source"] == "direct"
+        assert item["yaw_deg"] == image["attitude_deg"]["yaw"]
+        R = np.array(image["R_enu_from_cam"])
+        assert item["yaw_deg"] == pytest.approx(np.degrees(np.arctan2(R[1, 2], R[0, 2])), abs=1e-9)  # optical axis
+        assert item["sigma_enu_m"] == image["sigma"]["enu_m"]
+        cov = np.array(image["covariance"]["matrix"])
+        assert item["covariance_en_m2"] == cov[:2, :2].tolist()
+    # the same with a filter and a page: the fields come with every page's items
+    near = listing["items"][0]
+    page = client.get(f"/api/v1/images?near={near['lat_deg']},{near['lon_deg']}&radius_m=5&limit=1").get_json()
+    assert page["items"][0]["id"] == near["id"] and page["items"][0]["covariance_en_m2"] == near["covariance_en_m2"]
+    assert set(page["items"][0]) >= {"pose_source", "yaw_deg", "sigma_enu_m", "covariance_en_m2", "drive", "distance_m"}
+    # and they are documented in the OpenAPI document
+    props = client.get("/api/v1/openapi.json").get_json()["components"]["schemas"]["ImageSummary"]["properties"]
+    for name in ("pose_source", "yaw_deg", "sigma_enu_m", "covariance_en_m2", "drive"):
+        assert props[name]["description"], name
