@@ -15,8 +15,9 @@ after whitening::
     control      L_j ~ N(xyz_j, cov_j)
 
 Levenberg-Marquardt solves it about the mean navigation position (so large ENU coordinates
-lose no digits); ``gtsam.Marginals`` gives the covariances at the solution (the robust
-factors enter with their final Huber weights), converted into mri3d's convention.
+lose no digits): gtsam's policy, run from Python (``_levenberg_marquardt`` says why), stopping at
+``BundleOptions.relative_error_tol``; ``gtsam.Marginals`` gives the covariances at the solution
+(the robust factors enter with their final Huber weights), converted into mri3d's convention.
 
 What the data determine: a bias or mount component is 'determined' when its sigma without its own
 group's prior — the posterior information of (b, d) with the prior of that group (bias or mount)
@@ -49,7 +50,7 @@ from mri3d.adjustment.bundle_inputs import (
     StereoRig,
     finite,
 )
-from mri3d.adjustment.bundle_navigation import covariance_enu_from_tangent, navigation_factor
+from mri3d.adjustment.bundle_navigation import covariance_enu_from_tangent, navigation_factors
 from mri3d.adjustment.errors import DegenerateGeometry, InvalidInput
 
 __all__ = ["adjust_drive", "BundleAdjustment", "NavigationBias", "MountCorrection", "BIAS_COMPONENTS",
@@ -204,15 +205,9 @@ def adjust_drive(navigation: Navigation, rig: StereoRig, observations: Observati
                                       options.huber_k)
     _require_in_front(_project(G, S, Ks, obs, L0)[1], "at the start (navigation poses, starting landmarks)")
 
-    params = gtsam.LevenbergMarquardtParams()
-    params.setMaxIterations(int(options.max_iterations))
-    params.setRelativeErrorTol(float(options.relative_error_tol))
-    params.setAbsoluteErrorTol(0.0)
-    optimizer = gtsam.LevenbergMarquardtOptimizer(graph, initial, params)
     initial_error = graph.error(initial)
-    values = optimizer.optimize()
-    iterations = int(optimizer.iterations())
-    final_error = graph.error(values)
+    values, iterations, final_error = _levenberg_marquardt(graph, initial, int(options.max_iterations),
+                                                           float(options.relative_error_tol))
     if iterations >= options.max_iterations and final_error > 0:
         raise DegenerateGeometry("not_converged", f"Levenberg-Marquardt did not converge in {iterations} iterations "
                                                   f"(cost {initial_error:.6g} -> {final_error:.6g})")
@@ -254,6 +249,61 @@ def adjust_drive(navigation: Navigation, rig: StereoRig, observations: Observati
 
 # ---------- internals ---------------------------------------------------------------------------
 
+# gtsam.LevenbergMarquardtParams' defaults: lambdaInitial, lambdaFactor, lambdaUpperBound
+_LAMBDA_INITIAL, _LAMBDA_FACTOR, _LAMBDA_MAX = 1e-5, 10.0, 1e5
+
+
+def _levenberg_marquardt(graph, initial, max_iterations, relative_error_tol):
+    """Minimise ``graph`` from ``initial``: (values, iterations, final error).
+
+    The policy of gtsam's LevenbergMarquardtOptimizer (COLAMD ordering, multifrontal Cholesky,
+    damping lambda I added to the normal equations, lambda x10 after a rejected step up to 1e5,
+    /10 after an accepted one; stop when the cost falls by less than ``relative_error_tol`` of
+    itself, or cannot fall), run from Python. The reason: inside gtsam's optimizer the current
+    Values is a C++ object with no Python twin, so pybind11 hands every CustomFactor callback (the
+    navigation factors) a full copy of it, O(exposures + landmarks) per call, making each iteration
+    quadratic in the drive's length (1.2-2 s instead of 0.2 s at 300 exposures). Called from here
+    with a Values that Python owns, the callbacks get it by reference.
+
+    One departure: gtsam's lambda starts at 1e-5 and shrinks without bound, where here it starts
+    at 0 (a Gauss-Newton step) and drops back to 0 once it shrinks below 1e-5. Here lambda is
+    added to normal-equation diagonals of 1e3..1e7 (whitened costs), so either way it changes a
+    step by < 1e-8 of itself; the damping only matters after a rejected step, and is built then.
+    """
+    ordering = gtsam.Ordering.ColamdNonlinearFactorGraph(graph)
+    dims = None
+    values, error = initial, graph.error(initial)
+    lam, iterations = 0.0, 0
+    while iterations < max_iterations and error > 0.0:
+        linear = graph.linearize(values)
+        iterations += 1
+        while True:
+            system = linear
+            if lam > 0.0:
+                dims = dims or values.dims()
+                system = linear.clone()
+                root = np.sqrt(lam)
+                for key, dim in dims.items():
+                    system.push_back(gtsam.JacobianFactor(key, root * np.eye(dim), np.zeros(dim),
+                                                          gtsam.noiseModel.Unit.Create(dim)))
+            try:
+                candidate = values.retract(system.optimize(ordering))
+                new_error = graph.error(candidate)
+            except RuntimeError:               # gtsam's IndeterminantLinearSystemException
+                new_error = np.inf
+            if new_error <= error:
+                break
+            lam = max(lam * _LAMBDA_FACTOR, _LAMBDA_INITIAL)
+            if lam > _LAMBDA_MAX:              # no step lowers the cost: as good as it gets
+                return values, iterations, error
+        decrease = (error - new_error) / error
+        values, error = candidate, new_error
+        lam = lam / _LAMBDA_FACTOR if lam / _LAMBDA_FACTOR >= _LAMBDA_INITIAL else 0.0
+        if decrease <= relative_error_tol:
+            break
+    return values, iterations, error
+
+
 def _sym(M):
     return 0.5 * (M + M.T)
 
@@ -263,26 +313,29 @@ def _graph(G, G_cov, M, rig, obs, L0, control, origin, bias, mount, huber_k):
     initial = gtsam.Values()
     kb = _B if bias is not None else None
     kd = _D if mount is not None else None
-    for i in range(G.shape[0]):
-        graph.add(navigation_factor(G[i], G_cov[i], M, _x(i), kb, kd))
+    for i, f in enumerate(navigation_factors(G, G_cov, M, [_x(i) for i in range(G.shape[0])], kb, kd)):
+        graph.add(f)
         initial.insert(_x(i), gtsam.Pose3(G[i]))
     for j in range(L0.shape[0]):
         initial.insert(_l(j), gtsam.Point3(*L0[j]))
     cal = [gtsam.Cal3_S2(K[0, 0], K[1, 1], K[0, 1], K[0, 2], K[1, 2]) for K in (rig.K_left, rig.K_right)]
     body_P_right = gtsam.Pose3(rig.T_left_from_right)
     noises = {}
-    for k in range(obs.count):
-        s = float(obs.sigma_px[k])
-        if s not in noises:
+    factor = gtsam.GenericProjectionFactorCal3_S2
+    add = graph.add
+    x_keys = [_x(i) for i in range(G.shape[0])]
+    l_keys = [_l(j) for j in range(L0.shape[0])]
+    for uv, s, c, e, j in zip(obs.uv_px, obs.sigma_px.tolist(), obs.camera.tolist(), obs.exposure.tolist(),
+                              obs.landmark.tolist()):
+        noise = noises.get(s)
+        if noise is None:
             base = gtsam.noiseModel.Isotropic.Sigma(2, s)
-            noises[s] = base if huber_k is None else gtsam.noiseModel.Robust.Create(
+            noise = noises[s] = base if huber_k is None else gtsam.noiseModel.Robust.Create(
                 gtsam.noiseModel.mEstimator.Huber.Create(float(huber_k)), base)
-        uv = obs.uv_px[k]
-        e, j = obs.exposure[k], obs.landmark[k]
-        if obs.camera[k] == 0:
-            graph.add(gtsam.GenericProjectionFactorCal3_S2(uv, noises[s], _x(e), _l(j), cal[0]))
+        if c == 0:
+            add(factor(uv, noise, x_keys[e], l_keys[j], cal[0]))
         else:
-            graph.add(gtsam.GenericProjectionFactorCal3_S2(uv, noises[s], _x(e), _l(j), cal[1], body_P_right))
+            add(factor(uv, noise, x_keys[e], l_keys[j], cal[1], body_P_right))
     n_control = 0
     if control is not None:
         for j, xyz, c in zip(control.index, control.xyz_enu, control.covariance):

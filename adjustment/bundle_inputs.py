@@ -258,7 +258,14 @@ class BundleOptions:
 
     huber_k : Huber threshold in sigmas of the whitened image residual norm (None: plain least
         squares). max_iterations : Levenberg-Marquardt iterations before 'not_converged'.
-    relative_error_tol : LM stops when the cost decreases by less than this fraction.
+    relative_error_tol : LM stops when the cost decreases by less than this fraction. The
+        Huber weights make the tail converge linearly (each step 0.6-0.9 of the last). Measured on
+        the synthetic drives of bench/adjust.py (40-300 exposures), 1e-6 leaves every pose within
+        2e-3..2e-2 of its sigma of a solve run to convergence and 99 % of the landmarks within
+        4e-3 sigma (the worst, a landmark seen 4 times, 0.1 sigma), in 9-10 iterations; 1e-8 (the
+        earlier default) takes 13-17 for poses within 2e-4..3e-3 and that landmark at 0.04 sigma.
+        At 1000 exposures 1e-6 stops after 9 iterations, 1e-8 after 20; between the two, poses
+        differ by <= 0.025 sigma and the worst of 15,000 landmarks by 0.26 sigma.
     determined_ratio : a bias or mount component is 'determined' when the geometry alone (its
         prior removed) gives it a sigma below this fraction of its prior sigma.
     min_ray_angle_deg : landmarks triangulated for the start whose rays span less are refused.
@@ -267,7 +274,7 @@ class BundleOptions:
 
     huber_k: float | None = 1.345
     max_iterations: int = 100
-    relative_error_tol: float = 1e-8
+    relative_error_tol: float = 1e-6
     determined_ratio: float = 0.5
     min_ray_angle_deg: float = 0.1
     landmark_covariances: bool = True

@@ -24,6 +24,8 @@ X' = X Exp(xi), so to first order dtheta_enu = R w and dc_enu = R v. mri3d order
 
 from __future__ import annotations
 
+import math
+
 import gtsam
 import numpy as np
 
@@ -123,22 +125,175 @@ def navigation_jacobians(G, R_x, t_x, bias, mount_delta, T_imu_from_left, with_b
 
 
 def navigation_factor(G, covariance, T_imu_from_left, pose_key, bias_key=None, mount_key=None):
-    """A gtsam.CustomFactor on (X[, bias][, mount]) with residual :func:`navigation_residual`,
-    whitened by ``covariance`` (6, 6, mri3d convention). G and the mount are 4 x 4 (local ENU)."""
-    G = np.array(G, float)
-    M = np.array(T_imu_from_left, float)
-    keys = [pose_key] + [k for k in (bias_key, mount_key) if k is not None]
-    zero = np.zeros(6)
+    """A gtsam.CustomFactor on (X[, bias][, mount]) with residual :func:`navigation_residual` and the
+    Jacobians of :func:`navigation_jacobians`, whitened by ``covariance`` (6, 6, mri3d convention).
+    G and the mount are 4 x 4 (local ENU). One exposure's :func:`navigation_factors`."""
+    return navigation_factors(np.asarray(G, float)[None], np.asarray(covariance, float)[None], T_imu_from_left,
+                              [pose_key], bias_key, mount_key)[0]
 
-    def error(this, values, H):
-        X = values.atPose3(pose_key).matrix()
-        b = values.atVector(bias_key) if bias_key is not None else zero
-        d = values.atVector(mount_key) if mount_key is not None else zero
-        R_x, t_x = X[:3, :3], X[:3, 3]
-        if H is not None:
-            for k, J in enumerate(navigation_jacobians(G, R_x, t_x, b, d, M, bias_key is not None,
-                                                       mount_key is not None)):
-                H[k] = J
-        return navigation_residual(G, R_x, t_x, b, d, M)
 
-    return gtsam.CustomFactor(gtsam.noiseModel.Gaussian.Covariance(np.array(covariance, float)), keys, error)
+def navigation_factors(G, covariance, T_imu_from_left, pose_keys, bias_key=None, mount_key=None):
+    """The navigation factors of a drive: a list of gtsam.CustomFactor, factor i on
+    (pose_keys[i][, bias][, mount]) as :func:`navigation_factor` with G[i] (N, 4, 4) and
+    covariance[i] (N, 6, 6).
+
+    gtsam calls each factor's Python callback once or twice per exposure and iteration; one
+    exposure's algebra in numpy costs ~50-250 us of call overhead. So the factors share one
+    evaluation (:class:`_NavigationBatch`): the first callback that finds its inputs changed reads
+    every pose of the Values it was given and computes all N residuals and Jacobians at once; the
+    others find theirs computed from bit-identical inputs (their pose, bias and mount) and return
+    them. A callback whose inputs do not match always recomputes, so the cache cannot go stale.
+    """
+    batch = _NavigationBatch(np.asarray(G, float), T_imu_from_left, list(pose_keys), bias_key, mount_key)
+    keys_extra = [k for k in (bias_key, mount_key) if k is not None]
+    covariance = np.asarray(covariance, float)
+    return [gtsam.CustomFactor(gtsam.noiseModel.Gaussian.Covariance(np.array(covariance[i])), [k] + keys_extra,
+                               batch.callback(i))
+            for i, k in enumerate(batch.pose_keys)]
+
+
+class _NavigationBatch:
+    """Residuals and Jacobians of N navigation factors, evaluated together (see navigation_factors)."""
+
+    def __init__(self, G, T_imu_from_left, pose_keys, bias_key, mount_key):
+        M = np.array(T_imu_from_left, float)
+        self.R_m, self.l_m = M[:3, :3].copy(), M[:3, 3].copy()
+        self.R_m_R_GT = self.R_m @ np.transpose(G[:, :3, :3], (0, 2, 1))      # (N, 3, 3)
+        self.t_G = G[:, :3, 3].copy()
+        self.pose_keys, self.bias_key, self.mount_key = pose_keys, bias_key, mount_key
+        n = len(pose_keys)
+        self.inputs = [None] * n               # per factor: the bytes of (X, b, d) its entry was computed from
+        self.r = np.zeros((n, 6))
+        self.J = [np.zeros((n, 6, 6)) for _ in range(1 + (bias_key is not None) + (mount_key is not None))]
+
+    def callback(self, i):
+        pose_key, bias_key, mount_key = self.pose_keys[i], self.bias_key, self.mount_key
+
+        def error(this, values, H):
+            X = values.atPose3(pose_key).matrix()
+            b = values.atVector(bias_key) if bias_key is not None else _ZERO6
+            d = values.atVector(mount_key) if mount_key is not None else _ZERO6
+            key = X.tobytes() + b.tobytes() + d.tobytes()
+            if self.inputs[i] != key:
+                self._evaluate(values, i, X, b, d)
+            if H is not None:
+                for k, J in enumerate(self.J):
+                    H[k] = J[i]
+            return self.r[i]
+
+        return error
+
+    def _evaluate(self, values, i, X, b, d):
+        """Every factor's entry from ``values`` (only factor i's when some pose is missing from it)."""
+        idx = np.arange(len(self.pose_keys))
+        try:
+            Xs = np.stack([values.atPose3(k).matrix() for k in self.pose_keys])
+        except RuntimeError:                   # a Values without every pose: this factor alone
+            idx, Xs = np.array([i]), X[None]
+        r, J = _navigation_batch(Xs, b, d, self.R_m, self.l_m, self.R_m_R_GT[idx], self.t_G[idx],
+                                 self.bias_key is not None, self.mount_key is not None)
+        self.r[idx] = r
+        for dst, src in zip(self.J, J):
+            dst[idx] = src
+        tail = b.tobytes() + d.tobytes()
+        for k, Xk in zip(idx.tolist(), Xs):
+            self.inputs[k] = Xk.tobytes() + tail
+
+
+_ZERO6 = np.zeros(6)
+
+
+def _navigation_batch(X, b, d, R_m, l_m, R_m_R_GT, t_G, with_b, with_d):
+    """(N, 6) residuals and the list of (N, 6, 6) Jacobians (X[, b][, d]) of navigation_residual /
+    navigation_jacobians, vectorised over N poses X (N, 4, 4) sharing b and d."""
+    R_x, t_x = X[:, :3, :3], X[:, :3, 3]
+    E, J_lb = _exp_and_left_jacobian(b[3:])
+    D, J_ld = _exp_and_left_jacobian(d[3:])
+    R_p = R_x @ (D @ R_m).T                                   # IMU attitude (true mount)
+    a_true = R_p @ (l_m + d[:3])                              # true lever arm, ENU
+    R_nav = E @ R_p                                           # biased attitude
+    a_nom = R_nav @ l_m                                       # nominal lever arm on it
+    r = np.empty((len(X), 6))
+    r[:, :3] = t_x - a_true + a_nom + b[:3] - t_G
+    r[:, 3:] = _log_batch(R_nav @ R_m_R_GT)
+    Jr = _left_jacobian_inverse_batch(r[:, 3:])
+    S_nom = _skew_batch(a_nom)
+    C = _skew_batch(a_true) - S_nom @ E                       # d r_t / d (left rotation of R_p)
+    JrE = Jr @ E
+    J_x = np.zeros((len(X), 6, 6))
+    J_x[:, :3, :3] = C @ R_x
+    J_x[:, :3, 3:] = R_x
+    J_x[:, 3:, :3] = JrE @ R_x
+    out = [J_x]
+    if with_b:
+        J_b = np.zeros_like(J_x)
+        J_b[:, :3, :3] = _I3
+        J_b[:, :3, 3:] = -S_nom @ J_lb
+        J_b[:, 3:, 3:] = Jr @ J_lb
+        out.append(J_b)
+    if with_d:
+        Jd = -R_p @ J_ld                                      # left rotation of R_p per d_beta
+        J_d = np.zeros_like(J_x)
+        J_d[:, :3, :3] = -R_p
+        J_d[:, :3, 3:] = C @ Jd
+        J_d[:, 3:, 3:] = JrE @ Jd
+        out.append(J_d)
+    return r, out
+
+
+# ---------- the factors' rotation algebra ------------------------------------------------------
+# The same formulas and branches as ``so3`` and ``_left_jacobian``, equal to rounding (not bit for bit).
+
+_I3 = np.eye(3)
+
+
+def _skew(a):
+    x, y, z = a.tolist()
+    return np.array(((0.0, -z, y), (z, 0.0, -x), (-y, x, 0.0)))
+
+
+def _exp_and_left_jacobian(phi, jacobian=True):
+    """Exp(phi) (3, 3) and, when asked, the left Jacobian J_l(phi) (else None)."""
+    W = _skew(phi)
+    WW = W @ W
+    x, y, z = phi.tolist()
+    a2 = x * x + y * y + z * z
+    if a2 < 1e-10:                                   # |phi| < 1e-5: series, error < |phi|^3 / 6
+        R = _I3 + W + 0.5 * WW
+        return R, (_I3 + 0.5 * W + WW / 6.0) if jacobian else None
+    a = math.sqrt(a2)
+    s, c = math.sin(a), math.cos(a)
+    R = _I3 + (s / a) * W + ((1.0 - c) / a2) * WW
+    return R, (_I3 + ((1.0 - c) / a2) * W + ((a - s) / (a2 * a)) * WW) if jacobian else None
+
+
+def _skew_batch(a):
+    """(N, 3, 3) cross-product matrices of (N, 3) vectors."""
+    S = np.zeros(a.shape[:-1] + (3, 3))
+    S[..., 0, 1], S[..., 0, 2], S[..., 1, 2] = -a[..., 2], a[..., 1], -a[..., 0]
+    S[..., 1, 0], S[..., 2, 0], S[..., 2, 1] = a[..., 2], -a[..., 1], a[..., 0]
+    return S
+
+
+def _log_batch(R):
+    """(N, 3) so3.log of (N, 3, 3) rotations (its branches; those past pi / 2 handed to it one by one)."""
+    v = 0.5 * np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], axis=1)
+    s = np.sqrt(np.einsum("ni,ni->n", v, v))
+    c = 0.5 * (R[:, 0, 0] + R[:, 1, 1] + R[:, 2, 2] - 1.0)
+    angle = np.arctan2(s, c)
+    small = angle < 1e-4
+    f = np.where(small, 1.0 + angle * angle / 6.0, angle / np.where(small, 1.0, s))
+    out = v * f[:, None]
+    for k in np.flatnonzero(~small & (c <= 0.0)):
+        out[k] = so3.log(R[k])
+    return out
+
+
+def _left_jacobian_inverse_batch(phi):
+    """(N, 3, 3) J_l^-1 of (N, 3) rotation vectors, as ``_left_jacobian(phi, inverse=True)``."""
+    W = _skew_batch(phi)
+    a2 = np.einsum("ni,ni->n", phi, phi)
+    small = a2 < 1e-10
+    a = np.sqrt(np.where(small, 1.0, a2))
+    coef = np.where(small, 1.0 / 12.0, 1.0 / np.where(small, 1.0, a2) - (1.0 + np.cos(a)) / (2.0 * a * np.sin(a)))
+    return _I3 - 0.5 * W + coef[:, None, None] * (W @ W)

@@ -29,6 +29,8 @@ from mri3d.adjustment.bundle import (
 from mri3d.adjustment.bundle_navigation import (
     covariance_enu_from_tangent,
     covariance_tangent_from_enu,
+    navigation_factor,
+    navigation_factors,
     navigation_jacobians,
     navigation_residual,
 )
@@ -113,6 +115,75 @@ def test_navigation_jacobians_match_central_differences():
         np.testing.assert_allclose(J[1][:, k], (f(R, t, b + e, d) - f(R, t, b - e, d)) / (2 * h), atol=1e-8)
         np.testing.assert_allclose(J[2][:, k], (f(R, t, b, d + e) - f(R, t, b, d - e)) / (2 * h), atol=1e-8)
 
+
+def test_navigation_factor_matches_the_reference_functions():
+    """The factor's fast callback gives navigation_residual and navigation_jacobians (all four
+    combinations of bias and mount), and whitens by the stated covariance."""
+    G, M = _random_pose(), _random_pose(1.0)
+    X = G.copy()
+    X[:3, :3] = so3.exp(RNG.normal(0, 0.01, 3)) @ G[:3, :3]
+    X[:3, 3] += RNG.normal(0, 0.05, 3)
+    b, d = RNG.normal(0, 0.01, 6), RNG.normal(0, 0.01, 6)
+    A = RNG.normal(size=(6, 6))
+    cov = A @ A.T * 1e-4 + np.diag([1e-4] * 3 + [1e-6] * 3)
+    W = np.linalg.inv(np.linalg.cholesky(cov))
+    values = gtsam.Values()
+    values.insert(1, gtsam.Pose3(X))
+    values.insert(2, b)
+    values.insert(3, d)
+    for kb, kd in ((None, None), (2, None), (None, 3), (2, 3)):
+        f = navigation_factor(G, cov, M, 1, kb, kd)
+        bb, dd = (b if kb else np.zeros(6)), (d if kd else np.zeros(6))
+        r = navigation_residual(G, X[:3, :3], X[:3, 3], bb, dd, M)
+        Js = navigation_jacobians(G, X[:3, :3], X[:3, 3], bb, dd, M, kb is not None, kd is not None)
+        np.testing.assert_allclose(f.unwhitenedError(values), r, rtol=1e-12, atol=1e-15)
+        assert np.isclose(f.error(values), 0.5 * np.sum((W @ r) ** 2), rtol=1e-10)
+        A_lin, b_lin = f.linearize(values).jacobian()       # whitened by some square root of cov^-1
+        J, info = np.hstack(Js), np.linalg.inv(cov)
+        np.testing.assert_allclose(A_lin.T @ A_lin, J.T @ info @ J, rtol=1e-9, atol=1e-9 * np.abs(J.T @ info @ J).max())
+        np.testing.assert_allclose(A_lin.T @ b_lin, -J.T @ info @ r, rtol=1e-9, atol=1e-9 * np.abs(J.T @ info @ r).max())
+
+
+
+def test_navigation_factors_share_one_evaluation_without_going_stale():
+    """navigation_factors evaluates a drive's factors together; each factor still gives the reference
+    residual and Jacobians, after its own pose, another pose or the bias changes, and in a Values
+    holding only its own keys."""
+    n = 5
+    G = np.stack([_random_pose() for _ in range(n)])
+    M = _random_pose(1.0)
+    cov = np.repeat(np.diag([0.03, 0.03, 0.05, 3e-4, 3e-4, 8e-4])[None] ** 2, n, axis=0)
+    fs = navigation_factors(G, cov, M, list(range(n)), 10, 11)
+    values = gtsam.Values()
+    X = G.copy()
+    for i in range(n):
+        X[i, :3, :3] = so3.exp(RNG.normal(0, 0.01, 3)) @ G[i, :3, :3]
+        values.insert(i, gtsam.Pose3(X[i]))
+    values.insert(10, RNG.normal(0, 0.01, 6))
+    values.insert(11, RNG.normal(0, 0.01, 6))
+
+    def check(values, X):
+        b, d = values.atVector(10), values.atVector(11)
+        for i, f in enumerate(fs):
+            r = navigation_residual(G[i], X[i, :3, :3], X[i, :3, 3], b, d, M)
+            np.testing.assert_allclose(f.unwhitenedError(values), r, rtol=1e-12, atol=1e-15)
+            A, _ = f.linearize(values).jacobian()
+            J = np.hstack(navigation_jacobians(G[i], X[i, :3, :3], X[i, :3, 3], b, d, M, True, True))
+            info = np.linalg.inv(cov[i])
+            np.testing.assert_allclose(A.T @ A, J.T @ info @ J, rtol=1e-9, atol=1e-9 * np.abs(J.T @ info @ J).max())
+
+    check(values, X)
+    X[2, :3, 3] += 0.1                                   # one pose moves
+    values.update(2, gtsam.Pose3(X[2]))
+    check(values, X)
+    values.update(10, values.atVector(10) + 0.001)       # the bias moves
+    check(values, X)
+    own = gtsam.Values()                                 # a Values with factor 3's keys only
+    own.insert(3, gtsam.Pose3(X[3]))
+    own.insert(10, values.atVector(10))
+    own.insert(11, values.atVector(11))
+    np.testing.assert_allclose(fs[3].unwhitenedError(own), fs[3].unwhitenedError(values), rtol=1e-12, atol=1e-15)
+    check(values, X)
 
 # ---------- 1. exact data -----------------------------------------------------------------------
 
@@ -453,3 +524,30 @@ def test_refuses_degenerate_geometry(small):
     with pytest.raises(DegenerateGeometry) as info:
         _run(_with(s), landmarks_enu=behind)
     assert info.value.code == "behind_camera"
+
+
+# ---------- 7. the stopping rule ----------------------------------------------------------------
+
+def test_default_stopping_rule_stays_within_a_small_fraction_of_sigma():
+    """The default relative cost tolerance leaves every pose, landmark, bias and mount component within
+    a small fraction of its own sigma of a solve run to 1e-12 (the Huber tail converges linearly)."""
+    s = make_bundle_scene(40, seed=40)
+    nav, rig, obs = _inputs(s)
+    priors = {"bias": BiasPrior([0.3] * 3, np.radians([0.2] * 3)),
+              "mount": MountPrior(s.sigma_lever_arm_m, s.sigma_boresight_rad)}
+    r = adjust_drive(nav, rig, obs, **priors)
+    tight = adjust_drive(nav, rig, obs, **priors, options=BundleOptions(relative_error_tol=1e-12))
+    assert r.iterations < tight.iterations
+    sig = lambda c: np.sqrt(np.einsum("...ii->...i", c))
+    e = _pose_errors(r.T_enu_from_left, tight.T_enu_from_left)
+    assert np.abs(e / sig(tight.covariance)).max() < 5e-3
+    assert np.abs((r.landmarks_enu - tight.landmarks_enu) / sig(tight.landmark_covariance)).max() < 5e-2
+    vec = lambda x: np.r_[x.t_enu_m, x.theta_enu_rad] if hasattr(x, "t_enu_m") else np.r_[x.delta_lever_arm_m,
+                                                                                         x.delta_boresight_rad]
+    for a, b in ((r.bias, tight.bias), (r.mount, tight.mount)):
+        va, vb = vec(a), vec(b)
+        assert np.abs((va - vb) / sig(b.covariance)).max() < 5e-3
+        np.testing.assert_allclose(sig(a.covariance), sig(b.covariance), rtol=1e-3)
+    np.testing.assert_allclose(sig(r.covariance), sig(tight.covariance), rtol=1e-3)
+    np.testing.assert_allclose(sig(r.landmark_covariance), sig(tight.landmark_covariance), rtol=1e-2)
+    assert r.determined == tight.determined
