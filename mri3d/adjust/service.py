@@ -180,9 +180,8 @@ def adjust_stored_drive(store, drive: str, *, calibrate=(), gcp_file: str | None
     gcp_file : control points (as ``mri3d resect`` reads them), tied to tracks by ``build_problem``;
         check_names : those of them held out as check points.
     window : each exposure is matched with the next ``window`` exposures (``build_problem``).
-    max_tracks : keep the longest this many tracks (``build_problem``; None: all). On the bundled Karlsruhe
-        drive all 6,588 tracks (many seen by one pair only) take 35 s and leave a landmark without information
-        once Huber has weighted its observations down (singular_normal); the longest 2,000 take 3 s.
+    max_tracks : keep the longest this many tracks (``build_problem``; None: all). On the bundled 10 Karlsruhe
+        pairs all 5,217 tracks converge in 32 iterations (7 s of adjusting), the longest 2,000 in 25 (3 s).
 
     Returns the report (JSON-able dict; see the README section "Adjusting a drive"). Raises NotFoundError for
     an unknown drive, InputError for bad options, GeometryError when the engine refuses the geometry or a
