@@ -1,6 +1,9 @@
 """Shared fixtures: paths to the bundled real data and a Karlsruhe database built once per session."""
 
+import contextlib
 import copy
+import shutil
+import sqlite3
 from pathlib import Path
 
 import pytest
@@ -36,6 +39,17 @@ def karlsruhe_db(tmp_path_factory):
         report = ingest(store, load_manifest(KARLSRUHE_MANIFEST))
     assert report.stored == 10
     return path
+
+
+def copy_db(src: Path, dst: Path) -> Path:
+    """A private copy of a database (SQLite's online backup: consistent even while a server has it open) and of
+    its image folder; session fixtures are shared, so tests that write work on such a copy."""
+    with contextlib.closing(sqlite3.connect(src)) as a, contextlib.closing(sqlite3.connect(dst)) as b:
+        a.backup(b)
+    images = src.with_name(src.name + ".images")
+    if images.is_dir():
+        shutil.copytree(images, dst.with_name(dst.name + ".images"))
+    return dst
 
 
 def shared(*parts) -> Path:

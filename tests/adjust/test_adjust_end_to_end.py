@@ -30,14 +30,12 @@ absolute position error drops to the control points' level, without them it stay
 from __future__ import annotations
 
 import json
-import shutil
-import sqlite3
 from pathlib import Path
 
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from conftest import FIXTURES, GEOID_GRID
+from conftest import FIXTURES, GEOID_GRID, copy_db
 from scipy.spatial.transform import Rotation
 
 from mri3d.adjust.problem import DEFAULT_CONTROL_SIGMA_M
@@ -63,15 +61,6 @@ CHI2_6_95 = 12.592
 def run(*args):
     result = CliRunner().invoke(main, [str(a) for a in args], catch_exceptions=False)
     return result.exit_code, result.output
-
-
-def copy_db(src: Path, dst: Path) -> Path:
-    a, b = sqlite3.connect(src), sqlite3.connect(dst)
-    a.backup(b)
-    a.close()
-    b.close()
-    shutil.copytree(src.with_name(src.name + ".images"), dst.with_name(dst.name + ".images"))
-    return dst
 
 
 def ingest(drive_dir: Path, db: Path) -> dict:

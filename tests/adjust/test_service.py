@@ -16,13 +16,13 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import shutil
 import sqlite3
 from pathlib import Path
 
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from conftest import copy_db
 from synthetic.bundle_scene import make_bundle_scene
 
 from mri3d.adjust import service
@@ -35,16 +35,6 @@ from mri3d.measure.rays import load_camera, rig_jacobian
 
 DRIVE = "2010_03_09_drive_0023"
 MAX_TRACKS = 400
-
-
-def copy_db(src: Path, dst: Path) -> Path:
-    """A private copy of a database and its image folder (the session fixture is shared: never touched)."""
-    a, b = sqlite3.connect(src), sqlite3.connect(dst)
-    a.backup(b)
-    a.close()
-    b.close()
-    shutil.copytree(src.with_name(src.name + ".images"), dst.with_name(dst.name + ".images"))
-    return dst
 
 
 @pytest.fixture(scope="module")

@@ -333,7 +333,9 @@ def test_sigkill_at_random_moments_never_leaves_half_a_pair(tmp_path):
         # a seeded random moment, placed by progress: after the target-th image file of this run is named
         # (0: during start-up, migration or the first pair's features), a seeded fraction of a file's time later
         before = named_files(db)
-        target = before + rng.randrange(2 * N_PAIRS - before)
+        # (every file may be named already when the last kill came after the last file but before its pair's
+        # commit: then the next kill lands in the start-up or the remaining commit)
+        target = before + rng.randrange(max(1, 2 * N_PAIRS - before))
         extra = rng.random() * (t_first if target == before else per_file)
         child = Watched(ingest_cmd(manifest, db), db)
         if child.wait_until(lambda: named_files(db) >= target and (target > before or db.exists())):

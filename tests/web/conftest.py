@@ -11,9 +11,7 @@ from __future__ import annotations
 import contextlib
 import json
 import re
-import shutil
 import socket
-import sqlite3
 import subprocess
 import sys
 import time
@@ -24,6 +22,7 @@ from pathlib import Path
 from urllib.parse import urlsplit
 
 import pytest
+from conftest import copy_db
 
 from .browser import CHROMIUM, CHROMIUM_ARGS, browser_missing
 
@@ -141,11 +140,7 @@ def adjusted_db(karlsruhe_db, tmp_path_factory):
     from mri3d.db.store import Store
 
     db = tmp_path_factory.mktemp("adjusted") / "adjusted.sqlite"
-    with contextlib.closing(sqlite3.connect(karlsruhe_db)) as src, contextlib.closing(sqlite3.connect(db)) as dst:
-        src.backup(dst)  # a consistent copy even while the Karlsruhe server has the database open
-    images = karlsruhe_db.with_name(karlsruhe_db.name + ".images")
-    if images.is_dir():
-        shutil.copytree(images, db.with_name(db.name + ".images"))
+    copy_db(karlsruhe_db, db)  # a consistent copy even while the Karlsruhe server has the database open
     with Store(db) as store:
         report = adjust_stored_drive(store, "1", window=1, max_tracks=200)
     assert report["applied"] and report["refused"] is None, report.get("refused")
