@@ -23,5 +23,6 @@ def serve(db_path, host, port, threads):
         from mri3d.relocalize.retrieval import index_for
 
         index_for(store)  # build the relocalisation index now, not in the first query (4 s at 10,000 images)
-    click.echo(f"mri3d: serving {db_path} on http://{host}:{port}/api/v1/ (OpenAPI: /api/v1/openapi.json)")
+    click.echo(f"mri3d: serving {db_path} on http://{host}:{port}/api/v1/ (OpenAPI: /api/v1/openapi.json; "
+               f"the measuring page: http://{host}:{port}/)")
     waitress.serve(create_app({"DB_PATH": db_path}), host=host, port=port, threads=threads)
