@@ -68,6 +68,158 @@
     return matmul(matmul(transpose(inv3(pair.right.camera.K)), E), inv3(pair.left.camera.K));
   }
 
+  // ---- lens distortion (OpenCV's model) and the epipolar curve of distorted cameras -------------------------
+
+  /** OpenCV's coefficients k1 k2 p1 p2 [k3 [k4 k5 k6 [s1 s2 s3 s4]]] padded with zeros to 12 (tilt is not modelled). */
+  const distCoeffs = (dist) => { const k = (dist || []).slice(0, 12).map(Number); while (k.length < 12) k.push(0); return k; };
+  const hasDistortion = (dist) => (dist || []).some((c) => Math.abs(c) > 0);
+
+  /** Normalised undistorted (x, y) -> normalised distorted (xd, yd) and the Jacobian d(xd, yd)/d(x, y). */
+  function distortNormalised(k, x, y) {
+    const [k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4] = k;
+    const r2 = x * x + y * y, r4 = r2 * r2, r6 = r4 * r2;
+    const N = 1 + k1 * r2 + k2 * r4 + k3 * r6, D = 1 + k4 * r2 + k5 * r4 + k6 * r6;
+    const a = N / D, da = ((k1 + 2 * k2 * r2 + 3 * k3 * r4) * D - N * (k4 + 2 * k5 * r2 + 3 * k6 * r4)) / (D * D); // d a / d r2
+    const xd = x * a + 2 * p1 * x * y + p2 * (r2 + 2 * x * x) + s1 * r2 + s2 * r4;
+    const yd = y * a + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y + s3 * r2 + s4 * r4;
+    const px = s1 + 2 * s2 * r2, py = s3 + 2 * s4 * r2;
+    const J = [[a + 2 * x * x * da + 2 * p1 * y + 6 * p2 * x + 2 * x * px, 2 * x * y * da + 2 * p1 * x + 2 * p2 * y + 2 * y * px],
+      [2 * x * y * da + 2 * p1 * x + 2 * p2 * y + 2 * x * py, a + 2 * y * y * da + 6 * p1 * y + 2 * p2 * x + 2 * y * py]];
+    return { xd, yd, J };
+  }
+
+  /** Pixel of a point X = [X, Y, Z] in camera coordinates (Z > 0), as cv2.projectPoints with rvec = tvec = 0. */
+  function projectPoint(K, dist, X) {
+    const x = X[0] / X[2], y = X[1] / X[2];
+    const { xd, yd } = distortNormalised(distCoeffs(dist), x, y);
+    return [K[0][0] * xd + K[0][1] * yd + K[0][2], K[1][1] * yd + K[1][2]];
+  }
+
+  /** Normalised undistorted (x, y) of a raw (distorted) pixel: the inverse of projectPoint, as cv2.undistortPoints
+   * (without R and P) but iterated to convergence: OpenCV's fixed-point start, then Newton steps on the distortion
+   * until the reprojection is within 1e-9 px (cv2.undistortPoints stops after 5 fixed-point steps by default). */
+  function undistortPoint(K, dist, px) {
+    const fx = K[0][0], sk = K[0][1], cx = K[0][2], fy = K[1][1], cy = K[1][2];
+    const yd0 = (px[1] - cy) / fy, xd0 = (px[0] - cx - sk * yd0) / fx;
+    if (!hasDistortion(dist)) return [xd0, yd0];
+    const k = distCoeffs(dist), tol = 1e-9 / Math.max(Math.abs(fx), Math.abs(fy));
+    let x = xd0, y = yd0;
+    const residual = (x, y) => { const d = distortNormalised(k, x, y); return { ...d, ex: xd0 - d.xd, ey: yd0 - d.yd }; };
+    let r = residual(x, y);
+    for (let i = 0; i < 50 && Math.hypot(r.ex, r.ey) > tol; i++) {
+      const [[a, b], [c, d]] = r.J, det = a * d - b * c;
+      let dx, dy;
+      if (Math.abs(det) > 1e-12) { dx = (d * r.ex - b * r.ey) / det; dy = (a * r.ey - c * r.ex) / det; }
+      else { dx = r.ex; dy = r.ey; } // a fold of the model: a fixed-point step
+      let step = 1, next = residual(x + dx, y + dy);
+      while (Math.hypot(next.ex, next.ey) > Math.hypot(r.ex, r.ey) && step > 1e-4) { // damped if it overshoots
+        step /= 2; next = residual(x + step * dx, y + step * dy);
+      }
+      x += step * dx; y += step * dy; r = next;
+    }
+    return [x, y];
+  }
+
+  /** The largest normalised radius a pixel of the image can have (undistorted border pixels, with a 10 % margin):
+   * points further out are not seen, whatever the polynomial model says where it folds back. */
+  function viewRadius(K, dist, size) {
+    const [W, H] = size;
+    let rMax = 0;
+    for (let i = 0; i <= 16; i++) {
+      const u = -0.5 + (W * i) / 16, v = -0.5 + (H * i) / 16;
+      for (const p of [[u, -0.5], [u, H - 0.5], [-0.5, v], [W - 0.5, v]]) rMax = Math.max(rMax, Math.hypot(...undistortPoint(K, dist, p)));
+    }
+    return 1.1 * rMax;
+  }
+
+  /** Clip the segment p-q to the image [-0.5, W - 0.5] x [-0.5, H - 0.5] (Liang-Barsky): [t0, t1] along it, or null. */
+  function clipSegment(p, q, W, H, m = 0) {
+    let t0 = 0, t1 = 1;
+    const du = q[0] - p[0], dv = q[1] - p[1];
+    for (const [P, Q] of [[-du, p[0] + 0.5 + m], [du, W - 0.5 + m - p[0]], [-dv, p[1] + 0.5 + m], [dv, H - 0.5 + m - p[1]]]) {
+      if (P === 0) { if (Q < 0) return null; continue; }
+      const t = Q / P;
+      if (P < 0) { if (t > t1) return null; if (t > t0) t0 = t; } else { if (t < t0) return null; if (t < t1) t1 = t; }
+    }
+    return [t0, t1];
+  }
+
+  /** The epipolar curve in the right image of left pixel leftPx of a pair with lens distortion: the pixel is
+   * undistorted into its ray, points along the ray at depths (left camera z) from `near` m to infinity (the
+   * vanishing point) are projected with the right camera's K and distortion, the samples refined until each chord
+   * is within `tol` px of the curve, and the polyline clipped to the image `size` = [W, H] (default the right
+   * camera's size_px). Returns a list of polylines [[u, v], ...] (empty if the ray is not seen by the right camera).
+   * opts: {near = 0.5, far = 1000 (a sample; beyond it only the vanishing point), tol = 0.05}. */
+  function epipolarCurve(pair, leftPx, size, opts = {}) {
+    const near = opts.near ?? 0.5, far = opts.far ?? 1000, tol = opts.tol ?? 0.05;
+    const Kl = pair.left.camera.K, Kr = pair.right.camera.K, dr = pair.right.camera.dist;
+    const [W, H] = size || pair.right.camera.size_px;
+    const T = pair.T_left_from_right;
+    const R = transpose([T[0].slice(0, 3), T[1].slice(0, 3), T[2].slice(0, 3)]); // x_r = R x_l + t
+    const t = matvec(R, [T[0][3], T[1][3], T[2][3]]).map((x) => -x);
+    const [x, y] = undistortPoint(Kl, pair.left.camera.dist, leftPx);
+    const a = matvec(R, [x, y, 1]);
+    const rMax = hasDistortion(dr) ? viewRadius(Kr, dr, [W, H]) : Infinity;
+    // w = 1 / depth: X_r = depth (a + w t), and a pixel does not change with the positive factor depth
+    const at = (w) => {
+      const X = [a[0] + w * t[0], a[1] + w * t[1], a[2] + w * t[2]];
+      if (!(X[2] > 1e-12) || Math.hypot(X[0] / X[2], X[1] / X[2]) > rMax) return null;
+      return projectPoint(Kr, dr, X);
+    };
+    const ws = [0];
+    for (let d = far; d > near; d /= 2) ws.push(1 / d);
+    ws.push(1 / near);
+    // refine between samples: a chord further than tol from the curve's midpoint, or a seen/unseen boundary
+    const samples = [];
+    const refine = (w0, p0, w1, p1, depth) => {
+      const wm = (w0 + w1) / 2, pm = at(wm);
+      let split = depth < 40 && w1 - w0 > 1e-15;
+      if (split && p0 && p1 && pm) {
+        const du = p1[0] - p0[0], dv = p1[1] - p0[1], L = Math.hypot(du, dv);
+        const off = L > 0 ? Math.abs(du * (pm[1] - p0[1]) - dv * (pm[0] - p0[0])) / L : 0;
+        // the curve may be seen if the chord, widened by the midpoint's offset, or the midpoint meets the image
+        const seen = clipSegment(p0, p1, W, H, 2 * off + tol) || clipSegment(pm, pm, W, H, tol);
+        split = (off > tol || (L > 8 && depth < 12)) && !!seen; // short chords; detail only where it may be seen
+      } else if (split && !p0 && !p1 && !pm) split = false; // unseen (possibly a seen stretch between: rare)
+      else if (split && (!p0 !== !p1) && depth >= 30) split = false; // the seen/unseen boundary found to ~1e-9
+      if (split) { refine(w0, p0, wm, pm, depth + 1); samples.push([wm, pm]); refine(wm, pm, w1, p1, depth + 1); }
+    };
+    let prev = [ws[0], at(ws[0])];
+    samples.push(prev);
+    for (const w of ws.slice(1)) {
+      const cur = [w, at(w)];
+      refine(prev[0], prev[1], cur[0], cur[1], 0);
+      samples.push(cur); prev = cur;
+    }
+    // the seen samples, clipped to the image, as polylines
+    const lines = [];
+    let line = [];
+    const flush = () => { if (line.length >= 2) lines.push(line); line = []; };
+    for (let i = 0; i + 1 < samples.length; i++) {
+      const p = samples[i][1], q = samples[i + 1][1];
+      if (!p || !q) { flush(); continue; }
+      const c = clipSegment(p, q, W, H);
+      if (!c) { flush(); continue; }
+      const s = [p[0] + c[0] * (q[0] - p[0]), p[1] + c[0] * (q[1] - p[1])];
+      const e = [p[0] + c[1] * (q[0] - p[0]), p[1] + c[1] * (q[1] - p[1])];
+      if (!line.length) line.push(s);
+      line.push(e);
+      if (c[1] < 1) flush();
+    }
+    flush();
+    return lines;
+  }
+
+  /** What the right image shows for left pixel leftPx: {type: "line", abc} (a u + b v + c = 0) for a rectified pair
+   * (the same row) or one without distortion (F x), else {type: "curve", lines} (epipolarCurve's polylines). */
+  function epipolar(pair, leftPx, size) {
+    if (pair.left.camera.rectified && pair.right.camera.rectified) return { type: "line", abc: [0, 1, -leftPx[1]] };
+    if (!hasDistortion(pair.left.camera.dist) && !hasDistortion(pair.right.camera.dist)) {
+      return { type: "line", abc: matvec(fundamental(pair), [leftPx[0], leftPx[1], 1]) };
+    }
+    return { type: "curve", lines: epipolarCurve(pair, leftPx, size) };
+  }
+
   // ---- local metres around a latitude/longitude (WGS 84) ---------------------------------------------------
 
   const A_WGS84 = 6378137.0, E2 = 6.69437999014e-3;
@@ -124,7 +276,7 @@
   }, { collapsed: true }).addTo(map);
 
   const state = {
-    images: [], drives: new Map(), pair: null, F: null, mode: "point",
+    images: [], drives: new Map(), pair: null, epipolar: null, mode: "point",
     pending: null, // a refused left pixel waiting for its right pixel by hand: {left_px}
     points: [], // distance/polygon vertices: {spec, answer}
     observations: [], // n-ray: {image_id, px, pair_id, side}
@@ -448,6 +600,7 @@
           ctx.strokeText(o.label, x + 9, y - 9); ctx.fillText(o.label, x + 9, y - 9);
         }
       } else if (o.type === "path") {
+        if (o.dash) ctx.setLineDash(o.dash);
         ctx.beginPath();
         o.pts.forEach((p, i) => (i ? ctx.lineTo(...this.toCanvas(...p)) : ctx.moveTo(...this.toCanvas(...p))));
         if (o.closed) ctx.closePath();
@@ -465,11 +618,15 @@
   rightView.overlays = () => overlaysFor("right");
   const redraw = () => { leftView.draw(); rightView.draw(); };
 
-  function epipolarLine(leftPx) {
+  /** The epipolar line or curve in the right image of left pixel leftPx (cached: the curve takes a few ms). */
+  function epipolarOf(leftPx) {
     const p = state.pair;
     if (!p) return null;
-    if (p.left.camera.rectified && p.right.camera.rectified) return [0, 1, -leftPx[1]]; // the same row
-    return matvec(state.F, [leftPx[0], leftPx[1], 1]);
+    const size = p.right.camera.size_px || (rightView.img ? [rightView.w, rightView.h] : null);
+    if (!size) return null;
+    const key = `${p.id}:${leftPx[0]}:${leftPx[1]}:${size[0]}x${size[1]}`;
+    if (!state.epipolar || state.epipolar.key !== key) state.epipolar = { key, value: epipolar(p, leftPx, size) };
+    return state.epipolar.value;
   }
 
   function overlaysFor(side) {
@@ -489,8 +646,9 @@
     if (focus && focus.pair_id === p.id) {
       if (side === "left") out.push({ type: "point", u: focus.left_px[0], v: focus.left_px[1], color: "#e66100", width: 2.5 });
       else {
-        const line = epipolarLine(focus.left_px);
-        if (line) out.push({ type: "line", abc: line, color: "#4dd0e1", width: 1.5 });
+        const epi = epipolarOf(focus.left_px);
+        if (epi && epi.type === "line") out.push({ type: "line", abc: epi.abc, color: "#4dd0e1", width: 1.5 });
+        else if (epi) for (const pts of epi.lines) out.push({ type: "path", pts, dash: [6, 4], color: "#4dd0e1", width: 1.5 });
         if (focus.right_px) out.push({ type: "point", u: focus.right_px[0], v: focus.right_px[1], color: "#e66100", width: 2.5 });
       }
     }
@@ -533,7 +691,7 @@
     if (asked !== openToken) return; // another pair was asked for meanwhile
     if (!r.ok) { setStatus(problemText(r.body)); hint(problemText(r.body), true); return; }
     const pair = r.body;
-    state.pair = pair; state.F = fundamental(pair); state.pending = null; state.last = null;
+    state.pair = pair; state.epipolar = null; state.pending = null; state.last = null;
     $("[data-role=pair-title]").textContent = `pair ${pair.id} · ${pair.drive} · frame ${pair.frame} · ` +
       `baseline ${fmt(pair.baseline_m, 3)} m`;
     showPoseSource(pair);
@@ -1039,6 +1197,7 @@
     document.body.dataset.ready = "true";
   }
   // The page's geometry, for tests and the curious (the console): pure functions, no state.
-  window.mri3dPage = Object.freeze({ fundamental, ellipseRing, heading, offset, utmEpsg });
+  window.mri3dPage = Object.freeze({ fundamental, undistortPoint, projectPoint, epipolarCurve, epipolar, ellipseRing,
+    heading, offset, utmEpsg });
   start();
 })();
