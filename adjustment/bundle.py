@@ -203,7 +203,8 @@ def adjust_drive(navigation: Navigation, rig: StereoRig, observations: Observati
 
     graph, initial, counts_f = _graph(G, navigation.covariance, M, rig, obs, L0, control, origin, bias, mount,
                                       options.huber_k)
-    _require_in_front(_project(G, S, Ks, obs, L0)[1], "at the start (navigation poses, starting landmarks)")
+    uv_before, depth_before = _project(G, S, Ks, obs, L0)
+    _require_in_front(depth_before, "at the start (navigation poses, starting landmarks)")
 
     initial_error = graph.error(initial)
     values, iterations, final_error = _levenberg_marquardt(graph, initial, int(options.max_iterations),
@@ -227,7 +228,6 @@ def adjust_drive(navigation: Navigation, rig: StereoRig, observations: Observati
         raise DegenerateGeometry("singular_normal", f"the information matrix is singular at the solution ({exc})") from exc
     bias_out, mount_out, determined, undetermined = drive
 
-    uv_before = _project(G, S, Ks, obs, L0)[0]
     res_before, res_after = obs.uv_px - uv_before, obs.uv_px - uv_after
     if options.huber_k is None:
         weights = np.ones(obs.count)
@@ -313,9 +313,10 @@ def _graph(G, G_cov, M, rig, obs, L0, control, origin, bias, mount, huber_k):
     initial = gtsam.Values()
     kb = _B if bias is not None else None
     kd = _D if mount is not None else None
-    for i, f in enumerate(navigation_factors(G, G_cov, M, [_x(i) for i in range(G.shape[0])], kb, kd)):
+    x_keys = [_x(i) for i in range(G.shape[0])]
+    for i, f in enumerate(navigation_factors(G, G_cov, M, x_keys, kb, kd)):
         graph.add(f)
-        initial.insert(_x(i), gtsam.Pose3(G[i]))
+        initial.insert(x_keys[i], gtsam.Pose3(G[i]))
     for j in range(L0.shape[0]):
         initial.insert(_l(j), gtsam.Point3(*L0[j]))
     cal = [gtsam.Cal3_S2(K[0, 0], K[1, 1], K[0, 1], K[0, 2], K[1, 2]) for K in (rig.K_left, rig.K_right)]
@@ -323,7 +324,6 @@ def _graph(G, G_cov, M, rig, obs, L0, control, origin, bias, mount, huber_k):
     noises = {}
     factor = gtsam.GenericProjectionFactorCal3_S2
     add = graph.add
-    x_keys = [_x(i) for i in range(G.shape[0])]
     l_keys = [_l(j) for j in range(L0.shape[0])]
     for uv, s, c, e, j in zip(obs.uv_px, obs.sigma_px.tolist(), obs.camera.tolist(), obs.exposure.tolist(),
                               obs.landmark.tolist()):

@@ -24,8 +24,6 @@ X' = X Exp(xi), so to first order dtheta_enu = R w and dc_enu = R v. mri3d order
 
 from __future__ import annotations
 
-import math
-
 import gtsam
 import numpy as np
 
@@ -207,8 +205,8 @@ def _navigation_batch(X, b, d, R_m, l_m, R_m_R_GT, t_G, with_b, with_d):
     """(N, 6) residuals and the list of (N, 6, 6) Jacobians (X[, b][, d]) of navigation_residual /
     navigation_jacobians, vectorised over N poses X (N, 4, 4) sharing b and d."""
     R_x, t_x = X[:, :3, :3], X[:, :3, 3]
-    E, J_lb = _exp_and_left_jacobian(b[3:])
-    D, J_ld = _exp_and_left_jacobian(d[3:])
+    E, J_lb = so3.exp(b[3:]), _left_jacobian(b[3:])
+    D, J_ld = so3.exp(d[3:]), _left_jacobian(d[3:])
     R_p = R_x @ (D @ R_m).T                                   # IMU attitude (true mount)
     a_true = R_p @ (l_m + d[:3])                              # true lever arm, ENU
     R_nav = E @ R_p                                           # biased attitude
@@ -217,8 +215,8 @@ def _navigation_batch(X, b, d, R_m, l_m, R_m_R_GT, t_G, with_b, with_d):
     r[:, :3] = t_x - a_true + a_nom + b[:3] - t_G
     r[:, 3:] = _log_batch(R_nav @ R_m_R_GT)
     Jr = _left_jacobian_inverse_batch(r[:, 3:])
-    S_nom = _skew_batch(a_nom)
-    C = _skew_batch(a_true) - S_nom @ E                       # d r_t / d (left rotation of R_p)
+    S_nom = so3.skew(a_nom)
+    C = so3.skew(a_true) - S_nom @ E                       # d r_t / d (left rotation of R_p)
     JrE = Jr @ E
     J_x = np.zeros((len(X), 6, 6))
     J_x[:, :3, :3] = C @ R_x
@@ -242,37 +240,10 @@ def _navigation_batch(X, b, d, R_m, l_m, R_m_R_GT, t_G, with_b, with_d):
 
 
 # ---------- the factors' rotation algebra ------------------------------------------------------
-# The same formulas and branches as ``so3`` and ``_left_jacobian``, equal to rounding (not bit for bit).
+# Batched over the exposures: so3.log and _left_jacobian(inverse=True) with the same formulas and branches,
+# equal to rounding (not bit for bit); so3.skew is batched already.
 
 _I3 = np.eye(3)
-
-
-def _skew(a):
-    x, y, z = a.tolist()
-    return np.array(((0.0, -z, y), (z, 0.0, -x), (-y, x, 0.0)))
-
-
-def _exp_and_left_jacobian(phi, jacobian=True):
-    """Exp(phi) (3, 3) and, when asked, the left Jacobian J_l(phi) (else None)."""
-    W = _skew(phi)
-    WW = W @ W
-    x, y, z = phi.tolist()
-    a2 = x * x + y * y + z * z
-    if a2 < 1e-10:                                   # |phi| < 1e-5: series, error < |phi|^3 / 6
-        R = _I3 + W + 0.5 * WW
-        return R, (_I3 + 0.5 * W + WW / 6.0) if jacobian else None
-    a = math.sqrt(a2)
-    s, c = math.sin(a), math.cos(a)
-    R = _I3 + (s / a) * W + ((1.0 - c) / a2) * WW
-    return R, (_I3 + ((1.0 - c) / a2) * W + ((a - s) / (a2 * a)) * WW) if jacobian else None
-
-
-def _skew_batch(a):
-    """(N, 3, 3) cross-product matrices of (N, 3) vectors."""
-    S = np.zeros(a.shape[:-1] + (3, 3))
-    S[..., 0, 1], S[..., 0, 2], S[..., 1, 2] = -a[..., 2], a[..., 1], -a[..., 0]
-    S[..., 1, 0], S[..., 2, 0], S[..., 2, 1] = a[..., 2], -a[..., 1], a[..., 0]
-    return S
 
 
 def _log_batch(R):
@@ -291,7 +262,7 @@ def _log_batch(R):
 
 def _left_jacobian_inverse_batch(phi):
     """(N, 3, 3) J_l^-1 of (N, 3) rotation vectors, as ``_left_jacobian(phi, inverse=True)``."""
-    W = _skew_batch(phi)
+    W = so3.skew(phi)
     a2 = np.einsum("ni,ni->n", phi, phi)
     small = a2 < 1e-10
     a = np.sqrt(np.where(small, 1.0, a2))

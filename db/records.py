@@ -228,6 +228,18 @@ def get_image(db: Database, image_id: int) -> dict | None:
     return _decode(rows[0]) if rows else None
 
 
+def get_images(db: Database, image_ids: list[int]) -> list[dict]:
+    """:func:`get_image` of many images in one query per 500 (SQLite's variable limit), in the order asked;
+    unknown ids are left out."""
+    ids = [int(i) for i in image_ids]
+    by_id: dict[int, dict] = {}
+    for k in range(0, len(ids), 500):
+        chunk = ids[k:k + 500]
+        marks = ", ".join("?" * len(chunk))
+        by_id.update((r["id"], _decode(r)) for r in db.query(_IMAGE_SQL + f" WHERE image.id IN ({marks})", chunk))
+    return [by_id[i] for i in ids if i in by_id]
+
+
 def get_pair(db: Database, pair_id: int) -> dict | None:
     """The pair row with its drive's name, project and time scale (images by id only)."""
     rows = list(db.query("SELECT pair.*, drive.name AS drive_name, drive.project_id, drive.time_scale, "

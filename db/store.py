@@ -154,6 +154,10 @@ class _Reads:
         """Image row with its current pose, camera, blob and drive columns (matrices decoded to lists), or None."""
         return records.get_image(self._db, image_id)
 
+    def get_images(self, image_ids) -> list[dict]:
+        """:meth:`get_image` of many images at once, in the order asked (unknown ids are left out)."""
+        return records.get_images(self._db, image_ids)
+
     def get_pair(self, pair_id: int) -> dict | None:
         """Pair row (id, drive_id, left_image_id, right_image_id, t_s, frame) with drive_name, project_id,
         time_scale and time_origin_s, or None."""
@@ -313,7 +317,7 @@ class Store(_Reads):
     - catalogue reads: ``counts``, ``get_project``, ``camera_rig_id``, ``find_drive``, ``drive_names``,
       ``drive_project_id``, ``pair_count``, ``sample_times``, ``ingest_runs``, ``stored_at``,
       ``adjustment_runs``, ``latest_adjustment``, ``latest_mount_calibration``;
-    - image/pair/pose reads: ``get_image``, ``get_pair``, ``pair_of_image``, ``pair_ids``, ``image_ids``
+    - image/pair/pose reads: ``get_image``, ``get_images``, ``get_pair``, ``pair_of_image``, ``pair_ids``, ``image_ids``
       (spatial box filter), ``pose_history``, ``direct_pose``, ``resection_poses``, ``terrain_maps``;
     - feature/landmark/retrieval reads: ``get_features``, ``images_with_features_among``,
       ``images_missing``, ``get_landmarks``, ``retrieval_vectors``, ``retrieval_generation``;

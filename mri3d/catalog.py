@@ -71,16 +71,17 @@ def mount_calibration_json(store: Store, rig_id: int, T_imu_from_cam_written) ->
     run = store.latest_mount_calibration(int(rig_id))
     if run is None:
         return None
-    cal = np.array(run["T_imu_from_left"], float)
+    T_imu_from_left_cal = np.array(run["T_imu_from_left"], float)
     d_l, d_b = np.array(run["delta_lever_arm_m"], float), np.array(run["delta_boresight_rad"], float)
-    written_left = np.eye(4)
-    written_left[:3, :3] = so3.exp(-d_b) @ cal[:3, :3]
-    written_left[:3, 3] = cal[:3, 3] - d_l
-    T_cam = cal @ np.linalg.inv(written_left) @ np.array(T_imu_from_cam_written, float)
+    T_imu_from_left_written = np.eye(4)
+    T_imu_from_left_written[:3, :3] = so3.exp(-d_b) @ T_imu_from_left_cal[:3, :3]
+    T_imu_from_left_written[:3, 3] = T_imu_from_left_cal[:3, 3] - d_l
+    T_imu_from_cam_cal = (T_imu_from_left_cal @ np.linalg.inv(T_imu_from_left_written)
+                          @ np.array(T_imu_from_cam_written, float))
     sigma = np.sqrt(np.clip(np.diag(np.array(run["mount_covariance"], float)), 0.0, None))
     names = ("lever_arm_x", "lever_arm_y", "lever_arm_z", "boresight_x", "boresight_y", "boresight_z")
     return {"run_id": run["id"], "drive_id": run["drive_id"], "created_at": run["created_at"], "frame": "imu",
-            "T_imu_from_cam": T_cam.tolist(),
+            "T_imu_from_cam": T_imu_from_cam_cal.tolist(),
             "delta_lever_arm_m": d_l.tolist(), "sigma_lever_arm_m": sigma[:3].tolist(),
             "delta_boresight_deg": np.degrees(d_b).tolist(), "sigma_boresight_deg": np.degrees(sigma[3:]).tolist(),
             "determined": dict(zip(names, map(bool, run["mount_determined"]))),
@@ -230,8 +231,7 @@ def list_images(store: Store, q: PairQuery) -> dict:
     """
     rows = _spatial_rows(store, q, store.image_ids)
     page = _page(rows, q, ("id", "drive_id", "camera", "pair_id", "t_s", "lat_deg", "lon_deg", "distance_m"))
-    for item in page["items"]:
-        row = store.get_image(item["id"])
+    for item, row in zip(page["items"], store.get_images([item["id"] for item in page["items"]]), strict=True):
         R_enu_from_cam = np.array(row["T_enu_from_cam"], float)[:3, :3]
         cov = np.array(row["pose_covariance"], float)
         item["drive"] = row["drive_name"]

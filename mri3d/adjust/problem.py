@@ -53,7 +53,7 @@ Navigation covariance (a model assumption; no data were fitted)
 
 Control and check points
     ``gcp_file`` (``gcp_list.txt`` or CSV, :func:`mri3d.quality.resection.read_control_points`):
-    image names are matched to the drive's stored images by the basename of their source path;
+    image names are matched to the drive's stored images by the end of their source path;
     coordinates go from the file's CRS to the project's ENU (pyproj via
     :mod:`mri3d.frames.geodesy`). Each named point becomes one track of its undistorted image
     observations, with the known position as its starting landmark. Neither file format carries a
@@ -152,8 +152,7 @@ class _Image:
     T_imu_from_cam: np.ndarray
     T_enu_from_cam: np.ndarray     # the direct pose
     covariance: np.ndarray         # the direct pose's covariance
-    basename: str
-    source_path: str = ""
+    source_path: str
 
 
 def _direct_pose(store, image_id: int) -> tuple[np.ndarray, np.ndarray]:
@@ -179,7 +178,7 @@ def _image(store, image_id: int) -> _Image:
     T, cov = _direct_pose(store, image_id)
     return _Image(int(row["id"]), int(row["camera_id"]), np.array(row["K"], float), np.array(row["dist"], float),
                   (int(row["width_px"]), int(row["height_px"])), np.array(row["T_imu_from_cam"], float), T, cov,
-                  Path(str(row.get("source_path") or "")).name, str(row.get("source_path") or ""))
+                  str(row.get("source_path") or ""))
 
 
 # ---------- the covariance split ----------------------------------------------------------------
@@ -404,8 +403,8 @@ def build_problem(store, drive: str, *, window: int = 3, gcp_file: str | None = 
     kp_index = tr.keypoint_index.copy()
     track = tr.track.copy()
 
-    X, smallest, stats_t = _keep_triangulated(T_enu_from_cam, Ks, exp, cam, uv, track, tr.count,
-                                              MAX_START_RESIDUAL_PX * scale)
+    X, stats_t = _keep_triangulated(T_enu_from_cam, Ks, exp, cam, uv, track, tr.count,
+                                    MAX_START_RESIDUAL_PX * scale)
     stats.update(stats_t)
     keep_track = np.isfinite(X[:, 0])
     if max_tracks is not None and keep_track.sum() > max_tracks:
@@ -479,28 +478,26 @@ def build_problem(store, drive: str, *, window: int = 3, gcp_file: str | None = 
 
 
 def _keep_triangulated(T_enu_from_cam, Ks, exp, cam, uv, track, n_tracks, max_residual_px):
-    """(T, 3) landmarks (NaN rows: dropped tracks), smallest eigenvalues, and counts."""
+    """(T, 3) landmarks (NaN rows: dropped tracks) and counts of the dropped ones by reason."""
     if n_tracks == 0:
-        return np.zeros((0, 3)), np.zeros(0), {"tracks_parallel": 0, "tracks_behind": 0,
-                                                "tracks_start_residual": 0}
+        return np.zeros((0, 3)), {"tracks_parallel": 0, "tracks_behind": 0, "tracks_start_residual": 0}
     Tm = T_enu_from_cam[exp, cam]
     Kinv = np.linalg.inv(np.stack(Ks))[cam]
     X, smallest = _triangulate(Tm[:, :3, 3], Tm[:, :3, :3], Kinv, uv, track, n_tracks)
     parallel = ~(smallest >= 1.0 - np.cos(np.radians(MIN_RAY_ANGLE_DEG)))
-    depth = np.einsum("mji,mj->mi", Tm[:, :3, :3], np.nan_to_num(X[track]) - Tm[:, :3, 3])[:, 2]
+    x_cam = np.einsum("mji,mj->mi", Tm[:, :3, :3], np.nan_to_num(X[track]) - Tm[:, :3, 3])  # metres, camera axes
     near = np.zeros(n_tracks, bool)
-    np.logical_or.at(near, track, ~(depth >= MIN_DEPTH_M))
+    np.logical_or.at(near, track, ~(x_cam[:, 2] >= MIN_DEPTH_M))
     behind = near & ~parallel
-    p = np.einsum("mij,mj->mi", np.stack(Ks)[cam],
-                  np.einsum("mji,mj->mi", Tm[:, :3, :3], np.nan_to_num(X[track]) - Tm[:, :3, 3]))
+    p = np.einsum("mij,mj->mi", np.stack(Ks)[cam], x_cam)
     with np.errstate(divide="ignore", invalid="ignore"):
         r = np.linalg.norm(p[:, :2] / p[:, 2:3] - uv, axis=1)
     worst = np.zeros(n_tracks)
     np.maximum.at(worst, track, np.where(np.isfinite(r), r, np.inf))
     gross = (worst > max_residual_px) & ~parallel & ~behind
     X[parallel | behind | gross] = np.nan
-    return X, smallest, {"tracks_parallel": int(np.sum(parallel)), "tracks_behind": int(np.sum(behind)),
-                         "tracks_start_residual": int(np.sum(gross))}
+    return X, {"tracks_parallel": int(np.sum(parallel)), "tracks_behind": int(np.sum(behind)),
+               "tracks_start_residual": int(np.sum(gross))}
 
 
 def image_for_name(stored: list, name: str):

@@ -78,6 +78,7 @@ def test_every_read_returns_plain_types(store):
         "latest_adjustment": store.latest_adjustment(drive["id"]),
         "latest_mount_calibration": store.latest_mount_calibration(drive["rig_id"]),
         "get_image": image,
+        "get_images": store.get_images([left, right, 10**6]),
         "get_pair": pair,
         "pair_of_image": store.pair_of_image(right),
         "pair_ids": store.pair_ids(drive["id"], box),
@@ -98,6 +99,7 @@ def test_every_read_returns_plain_types(store):
     for name, value in calls.items():
         assert_plain(value, name)
 
+    assert calls["get_images"] == [calls["get_image"], store.get_image(right)]
     assert calls["counts"]["pair"] == 10 and calls["counts"]["image"] == 20
     assert calls["pair_count"] == 10 and calls["drive_project_id"] == drive["project_id"]
     assert calls["find_drive"] == drive and calls["drive_names"] == [drive["name"]]
