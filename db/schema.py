@@ -148,3 +148,14 @@ def m0005_adjustment(db: Database) -> None:
     db["adjustment_run"].create_index(["drive_id"])
     db.execute("CREATE TRIGGER adjustment_run_checks_applied BEFORE INSERT ON adjustment_run WHEN NEW.applied "
                "NOT IN (0, 1) BEGIN SELECT RAISE(ABORT, 'adjustment_run.applied must be 0 or 1'); END")
+
+
+@migrations(name="0006_token")
+def m0006_token(db: Database) -> None:
+    """API tokens: a name, a role (reader < editor < admin) and the SHA-256 (hex) of the secret, never the
+    secret itself; a revoked token keeps its row (``revoked_at`` set), so names are never reused."""
+    db.execute(
+        "CREATE TABLE token (id INTEGER PRIMARY KEY, name TEXT NOT NULL UNIQUE, "
+        "role TEXT NOT NULL CHECK (role IN ('reader', 'editor', 'admin')), sha256 TEXT NOT NULL UNIQUE, "
+        "created_at TEXT NOT NULL, revoked_at TEXT) STRICT"
+    )

@@ -8,7 +8,8 @@ from pathlib import Path
 
 import click
 
-from mri3d.cli.common import DEFAULT_DB, db_option, echo_json, main, open_store, parse_floats, reports_errors
+from mri3d.cli.common import (DEFAULT_DB, db_option, echo_json, images_dir_option, main, open_store, parse_floats,
+                              reports_errors)
 from mri3d.errors import InputError
 
 # ---- measurement ---------------------------------------------------------------------
@@ -171,15 +172,18 @@ def accuracy(checkpoints, db_path, out_dir, as_json):
 @click.option("--image-id", type=int, help="Resect this stored image instead, with its own camera (needs --db).")
 @click.option("--db", "db_path", type=click.Path(dir_okay=False),
               default=lambda: os.environ.get("MRI3D_DB", DEFAULT_DB), show_default="$MRI3D_DB or ./mri3d.sqlite")
+@images_dir_option
 @click.option("--apply", is_flag=True, help="With --image-id: make the resection the image's current pose.")
+@click.option("--force", is_flag=True, help="With --apply: apply even a move the poses' sigmas do not explain (chi-square, 99 %).")
 @click.option("--sigma-px", default=1.0, show_default=True, help="Image noise of the control point pixels.")
 @click.option("--estimate-focal", is_flag=True, help="Estimate the focal length with the pose (>= 5 points).")
 @click.option("--exclude", multiple=True, help="Leave out this control point (a blunder); repeatable.")
 @click.option("--json", "as_json", is_flag=True)
 @reports_errors
-def resect_command(control_points, image_name, camera_file, image_id, db_path, apply, sigma_px, estimate_focal,
-                   exclude, as_json):
+def resect_command(control_points, image_name, camera_file, image_id, db_path, apply, force, sigma_px,
+                   estimate_focal, exclude, as_json):
     """Space resection of one photo from control points: a gcp_list.txt (OpenDroneMap/OpenSfM) or a CSV."""
+    from mri3d.cli.poses import local_user
     from mri3d.quality.resection import read_control_points, resect_photo, resect_stored_image, without
 
     crs, by_image = read_control_points(control_points)
@@ -190,7 +194,8 @@ def resect_command(control_points, image_name, camera_file, image_id, db_path, a
         raise InputError("give either --camera or --image-id", "camera")
     if image_id is not None:
         with open_store(db_path) as store:
-            out = resect_stored_image(store, image_id, by_image[image_name], crs, sigma_px, apply)
+            out = resect_stored_image(store, image_id, by_image[image_name], crs, sigma_px, apply, force=force,
+                                      by=local_user())
     else:
         try:
             camera = json.loads(Path(camera_file).read_text())
@@ -209,6 +214,12 @@ def resect_command(control_points, image_name, camera_file, image_id, db_path, a
     click.echo(f"  omega {a['omega']:.3f}  phi {a['phi']:.3f}  kappa {a['kappa']:.3f} deg   sigma "
                + " ".join(f"{v:.3f}" for v in s["attitude_deg"]) + " deg")
     click.echo("  DOP " + "  ".join(f"{k} {v:.4f}" for k, v in out["dop"].items()))
+    if "move" in out:
+        from mri3d.quality.pose_history import describe_move
+
+        click.echo(f"  moves image {out['image_id']} by {describe_move(out['move'])}"
+                   + ("  <- beyond the stated sigmas (chi-square 6 dof, 99 %)" if out["move"]["beyond_sigma"] else "")
+                   + (f"; applied as pose {out['pose_id']}" if out["applied"] else "; not applied"))
     for r in out["residuals_px"]:
         flag = "  <- blunder" if r["id"] in out["blunders"] else ""
         click.echo(f"  {r['id']:>32}  v {r['residual_px'][0]:+7.2f} {r['residual_px'][1]:+7.2f} px  "

@@ -107,24 +107,46 @@ def control_points_from_json(items) -> list[ControlPoint]:
     return out
 
 
+DIST_COUNTS = (4, 5, 8, 12, 14)  # the distortion models OpenCV takes: k1 k2 p1 p2 [k3 [k4 k5 k6 [s1..s4 [tx ty]]]]
+MIN_CONTROL_POINTS = 4
+
+
+def check_dist(dist, field: str = "camera.dist") -> np.ndarray:
+    """``dist`` as a float array of 4, 5, 8, 12 or 14 finite coefficients (what OpenCV accepts), else InputError."""
+    try:
+        d = np.asarray(dist, float).ravel()
+    except (TypeError, ValueError) as exc:
+        raise InputError("must be a list of numbers", field) from exc
+    if d.size not in DIST_COUNTS or not np.all(np.isfinite(d)):
+        raise InputError(f"must be 4, 5, 8, 12 or 14 finite coefficients (OpenCV's models), not {d.size}", field)
+    return d
+
+
 def _camera(camera: dict) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
     try:
         K = np.asarray(camera["K"], float).reshape(3, 3)
         size = tuple(int(v) for v in camera["size"])
-        dist = np.asarray(camera.get("dist", [0, 0, 0, 0, 0]), float).ravel()
     except (KeyError, TypeError, ValueError) as exc:
         raise InputError("needs K (3x3), size [w, h] and optionally dist", "camera") from exc
-    if not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0 or len(size) != 2:
-        raise InputError("K must be finite with positive focal lengths; size [w, h]", "camera")
+    dist = check_dist(camera.get("dist", [0, 0, 0, 0, 0]))
+    if not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0 or len(size) != 2 or min(size) < 1:
+        raise InputError("K must be finite with positive focal lengths; size [w, h] positive", "camera")
     return K, dist, size
 
 
 def resect_stored_image(store, image_id: int, points: list[ControlPoint], crs: str, sigma_px: float = 1.0,
-                        apply: bool = False) -> dict:
+                        apply: bool = False, force: bool = False, by: str | None = None) -> dict:
     """Resect a stored image with its own camera, in its project's ENU frame; ``apply`` makes the result the
-    image's current pose (source ``resection``), the earlier (direct) pose kept on record."""
+    image's current pose (source ``resection``), the earlier (direct) pose kept on record.
+
+    The answer's ``move`` says how far the resection moves the camera from its current pose (metres, degrees
+    and in sigma of the current pose, :func:`mri3d.quality.pose_history.pose_move`). ``apply`` refuses a move
+    the two poses' covariances do not explain (chi-square, 6 dof, 99 %: PoseMoveRefused, nothing stored) unless
+    ``force``. ``by`` (who applied it) goes into the
+    pose's note."""
     from mri3d.catalog import project_frame
     from mri3d.measure.rays import load_camera
+    from mri3d.quality.pose_history import PoseMoveRefused, current_pose, describe_move, pose_move
 
     cam = load_camera(store, image_id)
     frame = project_frame(store, cam.project_id)
@@ -132,15 +154,30 @@ def resect_stored_image(store, image_id: int, points: list[ControlPoint], crs: s
                        frame, sigma_px=sigma_px)
     out["image_id"] = image_id
     out["applied"] = False
-    if apply:
-        p = out["position"]
-        with store.write() as tx:
-            out["pose_id"] = tx.set_current_pose(
-                image_id, "resection", np.array(out["T_enu_from_cam"]), np.array(out["covariance"]["matrix"]),
-                f"{out['control_points']} control points, sigma0 {out['sigma0_px']:.3f} px",
-                p["lat_deg"], p["lon_deg"], p["h_m"])
-        out["applied"] = True
+    if not apply:
+        out["move"] = pose_move(*_current(current_pose(store, image_id)), out["T_enu_from_cam"],
+                                out["covariance"]["matrix"])
+        return out
+    p = out["position"]
+    with store.write() as tx:  # the move is measured against the pose current inside the write
+        out["move"] = move = pose_move(*_current(current_pose(tx, image_id)), out["T_enu_from_cam"],
+                                       out["covariance"]["matrix"])
+        if move["beyond_sigma"] and not force:
+            raise PoseMoveRefused(f"the resection would move image {image_id} by {describe_move(move)} "
+                                  f": the two poses disagree beyond their stated sigmas; nothing applied: check the control points, or apply "
+                                  f"anyway with force (CLI --force)", move)
+        note = f"{out['control_points']} control points, sigma0 {out['sigma0_px']:.3f} px" + (
+            f", forced past {describe_move(move)}" if move["beyond_sigma"] else "") + (f", by {by}" if by else "")
+        out["pose_id"] = tx.set_current_pose(
+            image_id, "resection", np.array(out["T_enu_from_cam"]), np.array(out["covariance"]["matrix"]), note,
+            p["lat_deg"], p["lon_deg"], p["h_m"])
+    out["applied"] = True
     return out
+
+
+def _current(row: dict) -> tuple[list, list]:
+    """(T_enu_from_cam, covariance) of an image row's current pose."""
+    return row["T_enu_from_cam"], row["pose_covariance"]
 
 
 def without(points: list[ControlPoint], exclude) -> list[ControlPoint]:
@@ -149,7 +186,11 @@ def without(points: list[ControlPoint], exclude) -> list[ControlPoint]:
     unknown = exclude - {p.id for p in points}
     if unknown:
         raise InputError(f"no control points called {sorted(unknown)}", "exclude")
-    return [p for p in points if p.id not in exclude]
+    kept = [p for p in points if p.id not in exclude]
+    if len(kept) < MIN_CONTROL_POINTS:
+        raise GeometryError(f"leaves {len(kept)} of the {len(points)} control points; a resection needs at "
+                            f"least {MIN_CONTROL_POINTS}", "exclude")
+    return kept
 
 
 def resect_photo(camera: dict, points: list[ControlPoint], crs: str, frame: LocalFrame | None = None,
@@ -160,6 +201,10 @@ def resect_photo(camera: dict, points: list[ControlPoint], crs: str, frame: Loca
     control points' centroid (on the ellipsoid).
     """
     K, dist, (w, h) = _camera(camera)
+    needed = MIN_CONTROL_POINTS + int(estimate_focal)
+    if len(points) < needed:
+        raise GeometryError(f"{len(points)} control points; a resection needs at least {needed}"
+                            + (" with estimate_focal" if estimate_focal else ""), "control_points")
     px = np.array([p.px for p in points])
     if np.any(px[:, 0] < -0.5) or np.any(px[:, 0] > w - 0.5) or np.any(px[:, 1] < -0.5) or np.any(px[:, 1] > h - 0.5):
         raise InputError(f"a pixel lies outside the {w}x{h} image", "control_points")

@@ -403,7 +403,7 @@ def test_migration_0005_on_an_old_database(tmp_path):
     db = Database(tmp_path / "old.sqlite")
     try:
         names = [m["name"] for m in db.query("SELECT name FROM _sqlite_migrations")]
-        assert names[-1] == "0005_adjustment" and not migrations.pending(db)
+        assert "0005_adjustment" in names and not migrations.pending(db)
         assert db["adjustment_run"].exists()
         db.execute("PRAGMA foreign_keys=OFF")
         db.execute("INSERT INTO pose (image_id, source, T_enu_from_cam, covariance, created_at) "

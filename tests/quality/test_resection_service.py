@@ -97,7 +97,7 @@ def test_cli_and_http(tmp_path):
     assert set(answer) >= {"position", "R_enu_from_cam", "attitude_deg", "sigma0_px", "covariance", "dop",
                            "residuals_px", "blunders"}
     r = client.post("/api/v1/resection", json={**body, "control_points": body["control_points"][:3]})
-    assert r.status_code == 422 and r.headers["Content-Type"] == "application/problem+json"
+    assert r.status_code == 400 and r.headers["Content-Type"] == "application/problem+json"  # the schema: min 4
 
 
 def test_resecting_a_stored_image_replaces_its_pose_and_keeps_the_direct_one(tmp_path):
