@@ -1,13 +1,19 @@
-"""Small helpers shared by the modules of ``mri3d.db``: its error, timestamps and JSON for matrices."""
+"""Small helpers shared by the modules of ``mri3d.db``: its error, timestamps, JSON for matrices and the test
+whether a database location is a path or a URL."""
 
 from __future__ import annotations
 
 import json
+import re
 from datetime import datetime, timezone
 
 
 class DatabaseError(Exception):
     """A storage failure; ``mri3d`` translates it into its own StorageError."""
+
+
+class LocationError(DatabaseError):
+    """A database location that names no usable store (an unsupported URL, an empty name, no image folder)."""
 
 
 def now_iso() -> str:
@@ -19,3 +25,32 @@ def dumps(value) -> str:
     if hasattr(value, "tolist"):
         value = value.tolist()
     return json.dumps(value, separators=(",", ":"))
+
+
+URL_RE = re.compile(r"^[A-Za-z][A-Za-z0-9+.\-]*://")
+
+
+def is_url(location) -> bool:
+    """Whether ``location`` has the form ``scheme://...``."""
+    return isinstance(location, str) and URL_RE.match(location) is not None
+
+
+def scheme(location: str) -> str:
+    return location.split("://", 1)[0].lower()
+
+
+def check_location(location) -> None:
+    """DatabaseError unless ``location`` is a non-empty path or a postgresql:// URL."""
+    if isinstance(location, str) and not location.strip():
+        raise LocationError("no database given: --db needs a file path or a postgresql:// URL")
+    if is_url(location) and scheme(location) not in ("postgresql", "postgres"):
+        raise LocationError(f"unsupported database URL {scheme(location)}://... (--db takes a file path for SQLite "
+                            "or a postgresql://user@host:port/dbname URL)")
+
+
+def check_path(path) -> None:
+    """DatabaseError unless ``path`` can name an SQLite file (not empty, not a ``scheme://`` URL)."""
+    check_location(path)
+    if is_url(path):
+        raise LocationError(f"{scheme(path)}://... is a server URL, not an SQLite file (open it with "
+                            "mri3d.storage.open_store)")

@@ -263,11 +263,15 @@ def find_drive(db: Database, name_or_id: str) -> dict | None:
 
 def _spatial_query(db: Database, select: str, image_column: str, drive_column: str, drive_id: int | None,
                    bbox: tuple[float, float, float, float] | None, order_by: str) -> list[dict]:
-    """``select`` filtered by drive and by a (min_lat, min_lon, max_lat, max_lon) box through the R*Tree."""
+    """``select`` filtered by drive and by a (min_lat, min_lon, max_lat, max_lon) box (inclusive, exact) through
+    the R*Tree; ``select`` names the located image ``image``."""
     where, params = [], []
     if bbox is not None:
         select += f" JOIN image_rtree r ON r.id = {image_column}"
         where.append("r.max_lat >= ? AND r.min_lat <= ? AND r.max_lon >= ? AND r.min_lon <= ?")
+        params += [bbox[0], bbox[2], bbox[1], bbox[3]]
+        # the R*Tree's 32-bit bounds let points up to ~0.4 m outside through: recheck in double precision
+        where.append("image.lat_deg BETWEEN ? AND ? AND image.lon_deg BETWEEN ? AND ?")
         params += [bbox[0], bbox[2], bbox[1], bbox[3]]
     if drive_id is not None:
         where.append(f"{drive_column} = ?")

@@ -4,7 +4,7 @@
 are the narrow interface the domain layer talks to; a PostgreSQL backend would
 implement the same methods. They deal in plain dicts, numbers, numpy arrays and
 bytes, never in domain objects, SQL text or driver objects; the SQL lives in
-records.py, features.py and landmarks.py, called only from here.
+records.py, features.py, landmarks.py and tokens.py, called only from here.
 
 Crash safety: image files are written first (temporary name, fsync, atomic
 rename to ``<sha256><suffix>``), then the rows that name them, all rows of a
@@ -28,7 +28,8 @@ import numpy as np
 from sqlite_utils import Database
 
 from mri3d.db import features, landmarks, records
-from mri3d.db.common import DatabaseError, dumps, now_iso
+from mri3d.db import tokens as token_records  # not plain `tokens`: Store.tokens() is a method
+from mri3d.db.common import DatabaseError, check_path, dumps, now_iso
 from mri3d.db.records import ConflictError
 from mri3d.db.schema import migrations
 
@@ -169,7 +170,7 @@ class _Reads:
 
     def pair_ids(self, drive_id: int | None = None, bbox: Box | None = None) -> list[dict]:
         """Pairs (id, t_s, drive_id, frame, lat_deg/lon_deg of the left image) in id order, filtered by drive
-        and by a (min_lat, min_lon, max_lat, max_lon) box in degrees (R*Tree: 32-bit float bounds)."""
+        and by a (min_lat, min_lon, max_lat, max_lon) box in degrees (inclusive, exact; through the R*Tree)."""
         return records.pair_ids(self._db, drive_id, bbox)
 
     def image_ids(self, drive_id: int | None = None, bbox: Box | None = None) -> list[dict]:
@@ -193,6 +194,21 @@ class _Reads:
     def terrain_maps(self, map_id: int | None = None) -> list[dict]:
         """Terrain maps built (newest first), or the one with ``map_id``; ``report`` decoded."""
         return records.terrain_maps(self._db, map_id)
+
+    def get_pose(self, pose_id: int) -> dict | None:
+        """One pose of any image, current or not: id, image_id, source, T_enu_from_cam (4x4 list, ENU m),
+        covariance (6x6 list, m^2 and rad^2), created_at, note; None when unknown."""
+        return token_records.get_pose(self._db, pose_id)
+
+    # ---- API tokens ----------------------------------------------------------------
+
+    def tokens(self) -> list[dict]:
+        """Every API token without its hash: id, name, role, created_at, revoked_at (None while live); id order."""
+        return token_records.tokens(self._db)
+
+    def token_by_hash(self, sha256_hex: str) -> dict | None:
+        """The unrevoked token (id, name, role, created_at) whose secret has this SHA-256 (hex), or None."""
+        return token_records.token_by_hash(self._db, sha256_hex)
 
     # ---- features, landmarks, retrieval ------------------------------------------
 
@@ -293,6 +309,15 @@ class Transaction(_Reads):
         determined (6 bools); its id."""
         return records.insert_adjustment_run(self._db, drive_id, rig_id, options, report, applied, mount)
 
+    def insert_token(self, name: str, role: str, sha256_hex: str) -> int:
+        """Record an API token (role reader, editor or admin) by the SHA-256 (hex) of its secret; its id.
+        ConflictError when a token of this name exists, live or revoked."""
+        return token_records.insert_token(self._db, name, role, sha256_hex)
+
+    def revoke_token(self, name: str) -> bool:
+        """Revoke the live token called ``name``; False when there is none (unknown or revoked already)."""
+        return token_records.revoke_token(self._db, name)
+
     def put_features(self, image_id: int, kp: np.ndarray, desc: np.ndarray, max_side_px: int = 0) -> None:
         """Store (replace) an image's features: keypoints (N, 2) full-resolution pixels, descriptors (N, 128)."""
         features.put_features(self._db, image_id, kp, desc, max_side_px)
@@ -318,19 +343,25 @@ class Store(_Reads):
       ``drive_project_id``, ``pair_count``, ``sample_times``, ``ingest_runs``, ``stored_at``,
       ``adjustment_runs``, ``latest_adjustment``, ``latest_mount_calibration``;
     - image/pair/pose reads: ``get_image``, ``get_images``, ``get_pair``, ``pair_of_image``, ``pair_ids``, ``image_ids``
-      (spatial box filter), ``pose_history``, ``direct_pose``, ``resection_poses``, ``terrain_maps``;
+      (spatial box filter), ``pose_history``, ``get_pose``, ``direct_pose``, ``resection_poses``, ``terrain_maps``;
+    - API token reads: ``tokens``, ``token_by_hash``;
     - feature/landmark/retrieval reads: ``get_features``, ``images_with_features_among``,
       ``images_missing``, ``get_landmarks``, ``retrieval_vectors``, ``retrieval_generation``;
     - writes: only through ``with store.write() as tx:`` -- a :class:`Transaction` with ``ensure_project``,
       ``ensure_rig``, ``ensure_drive``, ``insert_samples``, ``insert_pair``, ``insert_single_image``,
       ``set_current_pose``, ``insert_terrain_map``, ``insert_ingest_run``, ``insert_adjustment_run``, ``put_features``,
-      ``put_landmarks``, ``put_vector`` and all the reads; all of it commits or none of it;
+      ``put_landmarks``, ``put_vector``, ``insert_token``, ``revoke_token`` and all the reads; all of it commits
+      or none of it;
     - image files: ``images_dir``, ``blob_path(sha256, suffix)``, ``put_file(data, suffix)``.
     """
 
-    def __init__(self, path: str | os.PathLike, busy_timeout_s: float = 60.0, create: bool = True):
+    def __init__(self, path: str | os.PathLike, busy_timeout_s: float = 60.0, create: bool = True,
+                 images_dir: str | os.PathLike | None = None):
+        check_path(path)  # a URL is no file name: never create a folder called 'postgresql:'
         self.path = Path(path).resolve()  # absolute: file paths handed out must not depend on a later cwd
-        self.images_dir = self.path.with_name(self.path.name + ".images")
+        self.location = str(self.path)  # what names the database in messages and cache keys (as PostgresStore)
+        self.images_dir = (Path(images_dir).resolve() if images_dir is not None
+                           else self.path.with_name(self.path.name + ".images"))
         if not create and not self.path.is_file():
             raise DatabaseError(f"no database at {self.path} (ingest a drive first, or check --db)")
         try:

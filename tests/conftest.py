@@ -57,3 +57,61 @@ def shared(*parts) -> Path:
     if not path.exists():
         pytest.skip(f"needs ../shared/data/{'/'.join(parts)}")
     return path
+
+
+# ---- PostgreSQL/PostGIS (tests/pgcluster.py): one throwaway cluster per session, a fresh database per test ----
+
+@pytest.fixture(scope="session")
+def pg_cluster(tmp_path_factory):
+    """URL of a PostgreSQL/PostGIS cluster started for this session (skips when not installed)."""
+    from tests.pgcluster import start_postgres
+
+    url, stop = start_postgres(tmp_path_factory.mktemp("pgcluster"))
+    yield url
+    stop()
+
+
+_pg_databases = iter(range(1, 10**6))
+
+
+@pytest.fixture
+def pg_url(pg_cluster):
+    """URL of a new, empty database on the session's cluster (dropped after the test)."""
+    from mri3d.db.postgres import release
+    from tests.pgcluster import create_database, drop_database
+
+    name = f"t{next(_pg_databases)}"
+    url = create_database(pg_cluster, name)
+    yield url
+    release(url)
+    drop_database(pg_cluster, name)
+
+
+@pytest.fixture(scope="session")
+def pg_karlsruhe(pg_cluster, karlsruhe_db):
+    """(URL, images_dir) of a PostgreSQL database holding the rows of :func:`karlsruhe_db` (the 10 bundled pairs,
+    copied table by table: the same rows on both backends) with the SQLite file's image folder; a template for
+    :func:`pg_copy`, so treat it as read-only."""
+    from mri3d.db.postgres import PostgresStore, release
+    from tests.pgcluster import copy_sqlite_to_postgres, create_database
+
+    url = create_database(pg_cluster, "karlsruhe")
+    with PostgresStore(url, karlsruhe_db.with_name(karlsruhe_db.name + ".images")):
+        pass  # the schema
+    release(url)  # a template database must have no sessions
+    copied = copy_sqlite_to_postgres(karlsruhe_db, url)
+    assert copied["pair"] == 10 and copied["image"] == 20
+    return url, karlsruhe_db.with_name(karlsruhe_db.name + ".images")
+
+
+@pytest.fixture
+def pg_copy(pg_cluster, pg_karlsruhe):
+    """(URL, images_dir) of a private copy of :func:`pg_karlsruhe` (CREATE DATABASE ... TEMPLATE)."""
+    from mri3d.db.postgres import release
+    from tests.pgcluster import create_database, drop_database
+
+    name = f"k{next(_pg_databases)}"
+    url = create_database(pg_cluster, name, template="karlsruhe")
+    yield url, pg_karlsruhe[1]
+    release(url)
+    drop_database(pg_cluster, name)

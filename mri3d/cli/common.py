@@ -1,7 +1,9 @@
 """What every command shares: the ``mri3d`` click group, ``--db``, error reporting, JSON output.
 
-Every command takes ``--db PATH`` (default ``$MRI3D_DB``, else
-``./mri3d.sqlite``). Errors print one line to stderr and exit non-zero:
+Every command takes ``--db PATH_OR_URL`` (default ``$MRI3D_DB``, else
+``./mri3d.sqlite``): an SQLite file, or a ``postgresql://user@host:port/dbname``
+URL together with ``--images-dir`` (default ``$MRI3D_IMAGES_DIR``), the folder
+of its image files. Errors print one line to stderr and exit non-zero:
 2 for bad input, 1 for anything else mri3d refused.
 """
 
@@ -14,16 +16,45 @@ import sys
 
 import click
 
+from mri3d.db.common import LocationError
+from mri3d.db.locations import connect
 from mri3d.db.store import DatabaseError, Store
 from mri3d.errors import InputError, Mri3dError
 
 DEFAULT_DB = "mri3d.sqlite"
 
 
+IMAGES_DIR_META = "mri3d.images_dir"  # where the --images-dir value of the running command is kept (ctx.meta)
+
+
+def _keep_images_dir(ctx: click.Context, _param, value):
+    ctx.meta[IMAGES_DIR_META] = value or None
+    return value
+
+
+def images_dir_option(fn):
+    """``--images-dir DIR`` (default $MRI3D_IMAGES_DIR): kept in click's context for :func:`images_dir`, so
+    the commands' own signatures do not change."""
+    return click.option("--images-dir", type=click.Path(file_okay=False), expose_value=False, is_eager=True,
+                        default=lambda: os.environ.get("MRI3D_IMAGES_DIR") or None, callback=_keep_images_dir,
+                        show_default="$MRI3D_IMAGES_DIR; beside an SQLite file",
+                        help="Folder of the image files (content-addressed; required with a postgresql:// --db, "
+                             "may be shared by several servers).")(fn)
+
+
 def db_option(fn):
-    return click.option("--db", "db_path", type=click.Path(dir_okay=False), show_default="$MRI3D_DB or ./mri3d.sqlite",
+    fn = images_dir_option(fn)
+    return click.option("--db", "db_path", type=click.Path(dir_okay=False), metavar="PATH_OR_URL",
+                        show_default="$MRI3D_DB or ./mri3d.sqlite",
                         default=lambda: os.environ.get("MRI3D_DB", DEFAULT_DB),
-                        help="The mri3d database file.")(fn)
+                        help="The mri3d database: an SQLite file path or a postgresql://user@host:port/dbname URL "
+                             "(with --images-dir).")(fn)
+
+
+def images_dir() -> str | None:
+    """The running command's --images-dir (or $MRI3D_IMAGES_DIR), or None (outside a command too)."""
+    ctx = click.get_current_context(silent=True)
+    return ctx.meta.get(IMAGES_DIR_META) if ctx is not None else None
 
 
 def reports_errors(fn):
@@ -44,9 +75,12 @@ def reports_errors(fn):
 
 
 def open_store(db_path: str, create: bool = False) -> Store:
-    """The store at ``db_path``; only ingest commands create a new one."""
+    """The store at ``db_path`` (a path or a postgresql:// URL, with the command's --images-dir); only ingest
+    commands create a new one."""
     try:
-        return Store(db_path, create=create)
+        return connect(db_path, images_dir=images_dir(), create=create)
+    except LocationError as exc:  # bad input: exit 2
+        raise InputError(str(exc), "--db") from exc
     except DatabaseError as exc:
         raise Mri3dError(str(exc)) from exc
 

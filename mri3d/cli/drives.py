@@ -206,7 +206,7 @@ def image(image_id, db_path):
 def info(db_path):
     """Counts of what the database holds."""
     with open_store(db_path) as store:
-        echo_json({"db": str(Path(db_path).resolve()), **store.counts()})
+        echo_json({"db": store.location, **store.counts()})
 
 
 @main.command("map")

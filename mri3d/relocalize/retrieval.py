@@ -96,7 +96,7 @@ _lock = threading.Lock()
 
 def index_for(store) -> RetrievalIndex:
     """The database's retrieval index, rebuilt only when vectors were added or removed."""
-    key = str(store.path)
+    key = store.location  # the SQLite file or the PostgreSQL URL: one index per database and process
     gen = store.retrieval_generation()
     with _lock:
         hit = _cache.get(key)

@@ -12,7 +12,7 @@ import sqlite3
 import numpy as np
 import pytest
 
-from mri3d.db.store import DatabaseError, Store, Transaction, _Reads
+from mri3d.db.store import ConflictError, DatabaseError, Store, Transaction, _Reads
 from mri3d.relocalize.retrieval import VOCABULARY_NAME
 
 PLAIN = (str, int, float, bool, type(None), bytes)
@@ -38,15 +38,47 @@ def assert_plain(value, where="value"):
     raise AssertionError(f"{where}: {type(value).__module__}.{type(value).__qualname__} is not a plain type")
 
 
-@pytest.fixture(scope="module")
-def store(karlsruhe_db):
-    with Store(karlsruhe_db, create=False) as s:
+BACKENDS = ["sqlite", "postgresql"]  # the same tests on both stores (PostgreSQL skips when not installed)
+
+
+def transaction_class(store):
+    """The Transaction class of ``store``'s backend."""
+    if isinstance(store, Store):
+        return Transaction
+    from mri3d.db.postgres import PostgresTransaction
+
+    return PostgresTransaction
+
+
+@pytest.fixture(scope="module", params=BACKENDS)
+def store(request, karlsruhe_db):
+    """The Karlsruhe database (10 pairs) on each backend, opened read-only in spirit."""
+    if request.param == "sqlite":
+        with Store(karlsruhe_db, create=False) as s:
+            yield s
+        return
+    from mri3d.db.postgres import PostgresStore, release
+    from tests.pgcluster import create_database, drop_database
+
+    cluster = request.getfixturevalue("pg_cluster")
+    _, images = request.getfixturevalue("pg_karlsruhe")
+    url = create_database(cluster, "repository_reads", template="karlsruhe")
+    with PostgresStore(url, images, create=False) as s:
         yield s
+    release(url)
+    drop_database(cluster, "repository_reads")
 
 
-@pytest.fixture
-def copy(karlsruhe_db, tmp_path):
-    """A private copy of the Karlsruhe database (the session one is shared by other tests)."""
+@pytest.fixture(params=BACKENDS)
+def copy(request, karlsruhe_db, tmp_path):
+    """A private copy of the Karlsruhe database (the session one is shared by other tests), on each backend."""
+    if request.param == "postgresql":
+        from mri3d.db.postgres import PostgresStore
+
+        url, images = request.getfixturevalue("pg_copy")
+        with PostgresStore(url, images, create=False) as s:
+            yield s
+        return
     src, dst = sqlite3.connect(karlsruhe_db), sqlite3.connect(tmp_path / "copy.sqlite")
     src.backup(dst)
     src.close()
@@ -87,6 +119,9 @@ def test_every_read_returns_plain_types(store):
         "direct_pose": store.direct_pose(left),
         "resection_poses": store.resection_poses(drive["id"]),
         "terrain_maps": store.terrain_maps(),
+        "get_pose": store.get_pose(image["pose_id"]),
+        "tokens": store.tokens(),
+        "token_by_hash": store.token_by_hash("0" * 64),
         "get_features": store.get_features(left),
         "images_with_features_among": store.images_with_features_among([left, right, 10**6]),
         "images_missing": store.images_missing("landmark"),
@@ -135,19 +170,24 @@ def test_every_read_returns_plain_types(store):
     assert store.get_pair(10**6) is None and store.get_image(10**6) is None and store.get_features(10**6) is None
     assert store.get_landmarks(10**6) is None and store.find_drive("no such drive") is None
     assert store.pair_of_image(10**6) is None and store.drive_project_id(10**6) is None
+    pose = calls["get_pose"]
+    assert pose["id"] == image["pose_id"] and pose["image_id"] == left and pose["source"] == "direct"
+    assert pose["T_enu_from_cam"] == image["T_enu_from_cam"] and pose["covariance"] == image["pose_covariance"]
+    assert store.get_pose(10**6) is None
+    assert calls["token_by_hash"] is None and all("sha256" not in t for t in calls["tokens"])
 
 
 def test_no_sql_or_driver_handle_on_the_store(store):
     for name in ("db", "one", "all", "query", "execute"):
         assert not hasattr(store, name), name
     for write in ("insert_pair", "put_features", "set_current_pose", "ensure_project"):
-        assert not hasattr(store, write) and hasattr(Transaction, write)
+        assert not hasattr(store, write) and hasattr(transaction_class(store), write)
 
 
 def test_a_transaction_is_refused_after_its_block(copy):
     before = copy.counts()
     with copy.write() as tx:
-        assert isinstance(tx, Transaction)
+        assert isinstance(tx, transaction_class(copy))
     with pytest.raises(DatabaseError, match="transaction is over"):
         tx.ensure_project("late", 49.0, 8.4, 100.0)
     with pytest.raises(DatabaseError, match="transaction is over"):
@@ -190,3 +230,27 @@ def test_a_committed_transaction_is_kept(copy):
     assert [p["id"] for p in history][-1] == pose_id and history[-1]["current"] == 1
     assert copy.resection_poses(image["drive_id"])[-1]["pose_id"] == pose_id
     assert np.allclose(copy.get_image(1)["pose_covariance"], np.eye(6) * 1e-4)
+
+
+def test_tokens_are_kept_by_hash_and_revoked_by_name(copy):
+    with copy.write() as tx:
+        first = tx.insert_token("alice", "editor", "a" * 64)
+        second = tx.insert_token("bob", "reader", "b" * 64)
+        assert tx.token_by_hash("a" * 64)["name"] == "alice"  # reads inside see the writes
+    assert second > first
+    assert copy.token_by_hash("b" * 64) == {"id": second, "name": "bob", "role": "reader",
+                                            "created_at": copy.tokens()[1]["created_at"]}
+    with pytest.raises(ConflictError, match="alice"):
+        with copy.write() as tx:
+            tx.insert_token("alice", "admin", "c" * 64)
+    with pytest.raises(DatabaseError):  # a role outside reader/editor/admin is refused by the schema
+        with copy.write() as tx:
+            tx.insert_token("carol", "owner", "d" * 64)
+    with copy.write() as tx:
+        assert tx.revoke_token("alice") is True
+        assert tx.revoke_token("alice") is False and tx.revoke_token("nobody") is False
+    assert copy.token_by_hash("a" * 64) is None and copy.token_by_hash("b" * 64)["name"] == "bob"
+    listed = copy.tokens()
+    assert [t["name"] for t in listed] == ["alice", "bob"] and listed[0]["revoked_at"] is not None
+    assert listed[1]["revoked_at"] is None and all(set(t) == {"id", "name", "role", "created_at", "revoked_at"}
+                                                   for t in listed)

@@ -1,0 +1,386 @@
+"""The PostgreSQL/PostGIS store: the same interface as :class:`mri3d.db.store.Store` (reads) and its
+``Transaction`` (writes), on a server named by a ``postgresql://`` URL, with image files content-addressed
+under an ``images_dir`` exactly as SQLite's ``<db>.images/`` (several servers may share the folder).
+
+Connections come from one ``psycopg_pool.ConnectionPool`` per (URL, process id), created at first use, so
+workers forked after start each get their own; opening a store borrows a connection (cheap), ``close()``
+returns it. Reads run in autocommit (each statement sees the latest commits, readers never block);
+``write()`` is one PostgreSQL transaction that first takes a transaction-level advisory lock, so writers are
+serialised like SQLite's ``BEGIN IMMEDIATE`` and a pair is stored whole or not at all. Driver errors leave as
+:class:`DatabaseError`; the SQL lives in :mod:`mri3d.db.pg_records` and :mod:`mri3d.db.pg_schema`.
+"""
+
+from __future__ import annotations
+
+import atexit
+import contextlib
+import functools
+import os
+import threading
+from pathlib import Path
+from typing import Iterator
+from urllib.parse import urlsplit, urlunsplit
+
+import numpy as np
+import psycopg
+from psycopg.rows import dict_row
+from psycopg_pool import ConnectionPool
+
+from mri3d.db import pg_records as rec
+from mri3d.db import pg_schema
+from mri3d.db.common import DatabaseError, now_iso
+from mri3d.db.store import Store, Transaction, _Reads
+
+__all__ = ["SCHEMES", "PostgresStore", "PostgresTransaction", "redact", "release"]
+
+SCHEMES = ("postgresql", "postgres")
+POOL_MAX_SIZE = int(os.environ.get("MRI3D_PG_POOL_SIZE", "8"))  # connections per process
+CONNECT_TIMEOUT_S = 10
+
+# Messages of the CHECK constraints, as SQLite's triggers word them.
+_CHECKS = {
+    "pose_checks_source": "pose.source must be direct, resection, imported or adjusted",
+    "adjustment_run_checks_applied": "adjustment_run.applied must be 0 or 1",
+    "token_checks_role": "token.role must be reader, editor or admin",
+}
+
+
+def redact(url: str) -> str:
+    """The URL without its password (for messages and cache keys)."""
+    parts = urlsplit(url)
+    if parts.password is None:
+        return url
+    host = parts.hostname or ""
+    if parts.port:
+        host += f":{parts.port}"
+    user = parts.username or ""
+    return urlunsplit(parts._replace(netloc=f"{user}@{host}" if user else host))
+
+
+def _message(exc: psycopg.Error) -> str:
+    constraint = getattr(getattr(exc, "diag", None), "constraint_name", None)
+    if constraint in _CHECKS:
+        return f"{_CHECKS[constraint]} ({exc})".replace("\n", " ")
+    return str(exc).strip().replace("\n", " ")
+
+
+def _translating(cls):
+    """Wrap the public methods of ``cls`` so a psycopg error leaves as :class:`DatabaseError`."""
+    for name, fn in list(vars(cls).items()):
+        if name.startswith("_") or not callable(fn):
+            continue
+
+        def wrapped(*args, __fn=fn, **kwargs):
+            try:
+                return __fn(*args, **kwargs)
+            except psycopg.Error as exc:
+                raise DatabaseError(_message(exc)) from exc
+
+        functools.update_wrapper(wrapped, fn)
+        setattr(cls, name, wrapped)
+    return cls
+
+
+def _same_doc(cls, model):
+    """Give ``cls``'s public methods the docstrings of the SQLite ``model`` (one interface, one description)."""
+    for name, fn in vars(cls).items():
+        if not name.startswith("_") and callable(fn) and getattr(model, name, None) is not None:
+            fn.__doc__ = getattr(model, name).__doc__ or fn.__doc__
+    return cls
+
+
+# ---- one pool per (URL, process) ------------------------------------------------------
+
+class _Pool:
+    """A connection pool of one process for one URL, and whether its schema is known to be current."""
+
+    def __init__(self, url: str):
+        with psycopg.connect(url, connect_timeout=CONNECT_TIMEOUT_S):  # fail fast with the server's reason
+            pass
+        self.pool = ConnectionPool(url, min_size=1, max_size=POOL_MAX_SIZE, open=True, name=redact(url),
+                                   kwargs={"autocommit": True, "row_factory": dict_row,
+                                           "connect_timeout": CONNECT_TIMEOUT_S})
+        self.migrated = False
+
+
+_pools: dict[tuple[str, int], _Pool] = {}
+_pools_lock = threading.Lock()
+
+
+def _pool_for(url: str) -> _Pool:
+    key = (url, os.getpid())
+    with _pools_lock:
+        pool = _pools.get(key)
+        if pool is None:
+            pool = _pools[key] = _Pool(url)
+        return pool
+
+
+def release(url: str) -> None:
+    """Close this process's pool for ``url`` (its connections end; the next open makes a new pool). For
+    tests and tools that must drop or copy the database, which PostgreSQL refuses while it has sessions."""
+    with _pools_lock:
+        pool = _pools.pop((url, os.getpid()), None)
+    if pool is not None:
+        pool.pool.close()
+
+
+@atexit.register
+def _close_pools() -> None:
+    pid = os.getpid()
+    for (_, owner), pool in list(_pools.items()):
+        if owner == pid:
+            with contextlib.suppress(Exception):
+                pool.pool.close(timeout=1)
+
+
+# ---- the interface ---------------------------------------------------------------------
+
+@_translating
+class _PgReads:
+    """The read half of the interface on PostgreSQL (see :class:`mri3d.db.store._Reads`)."""
+
+    @property
+    def _conn(self):
+        raise NotImplementedError
+
+    def counts(self) -> dict[str, int]:
+        return rec.counts(self._conn)
+
+    def get_project(self, project_id: int) -> dict | None:
+        return rec.get_project(self._conn, project_id)
+
+    def find_drive(self, name_or_id: str) -> dict | None:
+        return rec.find_drive(self._conn, name_or_id)
+
+    def camera_rig_id(self, camera_id: int) -> int | None:
+        return rec.camera_rig_id(self._conn, camera_id)
+
+    def get_camera(self, camera_id: int) -> dict | None:
+        return rec.get_camera(self._conn, camera_id)
+
+    def drive_names(self) -> list[str]:
+        return rec.drive_names(self._conn)
+
+    def drive_project_id(self, drive_id: int) -> int | None:
+        return rec.drive_project_id(self._conn, drive_id)
+
+    def pair_count(self, drive_id: int) -> int:
+        return rec.pair_count(self._conn, drive_id)
+
+    def sample_times(self, drive_id: int) -> np.ndarray:
+        return np.array(rec.sample_times(self._conn, drive_id), dtype=np.float64)
+
+    def ingest_runs(self, drive_id: int) -> list[dict]:
+        return rec.ingest_runs(self._conn, drive_id)
+
+    def adjustment_runs(self, drive_id: int) -> list[dict]:
+        return rec.adjustment_runs(self._conn, drive_id)
+
+    def latest_adjustment(self, drive_id: int) -> dict | None:
+        return rec.latest_adjustment(self._conn, drive_id)
+
+    def latest_mount_calibration(self, rig_id: int) -> dict | None:
+        return rec.latest_mount_calibration(self._conn, rig_id)
+
+    def stored_at(self, kind: str, drive_id: int, t_s: float) -> int | None:
+        return rec.stored_at(self._conn, kind, drive_id, t_s)
+
+    def get_image(self, image_id: int) -> dict | None:
+        return rec.get_image(self._conn, image_id)
+
+    def get_images(self, image_ids) -> list[dict]:
+        return rec.get_images(self._conn, image_ids)
+
+    def get_pair(self, pair_id: int) -> dict | None:
+        return rec.get_pair(self._conn, pair_id)
+
+    def pair_of_image(self, image_id: int) -> dict | None:
+        return rec.pair_of_image(self._conn, image_id)
+
+    def pair_ids(self, drive_id: int | None = None, bbox=None) -> list[dict]:
+        return rec.pair_ids(self._conn, drive_id, bbox)
+
+    def image_ids(self, drive_id: int | None = None, bbox=None) -> list[dict]:
+        return rec.image_ids(self._conn, drive_id, bbox)
+
+    def pose_history(self, image_id: int) -> list[dict]:
+        return rec.pose_history(self._conn, image_id)
+
+    def direct_pose(self, image_id: int) -> dict | None:
+        return rec.direct_pose(self._conn, image_id)
+
+    def get_pose(self, pose_id: int) -> dict | None:
+        return rec.get_pose(self._conn, pose_id)
+
+    def resection_poses(self, drive_id: int) -> list[dict]:
+        return rec.resection_poses(self._conn, drive_id)
+
+    def terrain_maps(self, map_id: int | None = None) -> list[dict]:
+        return rec.terrain_maps(self._conn, map_id)
+
+    def tokens(self) -> list[dict]:
+        return rec.tokens(self._conn)
+
+    def token_by_hash(self, sha256_hex: str) -> dict | None:
+        return rec.token_by_hash(self._conn, sha256_hex)
+
+    def get_features(self, image_id: int):
+        return rec.get_features(self._conn, image_id)
+
+    def images_with_features_among(self, image_ids) -> list[int]:
+        return rec.images_with_features_among(self._conn, image_ids)
+
+    def images_missing(self, table: str) -> list[int]:
+        return rec.images_missing(self._conn, table)
+
+    def get_landmarks(self, image_id: int):
+        return rec.get_landmarks(self._conn, image_id)
+
+    def retrieval_vectors(self, vocabulary: str, image_ids=None):
+        return rec.vectors(self._conn, vocabulary, image_ids)
+
+    def retrieval_generation(self) -> tuple:
+        return rec.generation(self._conn)
+
+
+@_translating
+class PostgresTransaction(_PgReads):
+    """One open write transaction (from :meth:`PostgresStore.write`): the writes of
+    :class:`mri3d.db.store.Transaction` plus every read (which sees the writes so far)."""
+
+    def __init__(self, conn):
+        self.__conn = conn
+        self._open = True
+
+    @property
+    def _conn(self):
+        if not self._open:
+            raise DatabaseError("the transaction is over: write inside 'with store.write() as tx:'")
+        return self.__conn
+
+    def ensure_project(self, name: str, origin_lat_deg: float, origin_lon_deg: float, origin_h_m: float,
+                       default_crs: str | None = None) -> dict:
+        return rec.ensure_project(self._conn, name, origin_lat_deg, origin_lon_deg, origin_h_m, default_crs)
+
+    def ensure_rig(self, project_id: int, name: str, cameras: list[dict], left: str | None,
+                   right: str | None) -> dict[str, int]:
+        return rec.ensure_rig(self._conn, project_id, name, cameras, left, right)
+
+    def ensure_drive(self, project_id: int, rig_id: int, name: str, **meta) -> tuple[int, bool]:
+        return rec.ensure_drive(self._conn, project_id, rig_id, name, **meta)
+
+    def insert_samples(self, drive_id: int, rows: list[dict]) -> None:
+        rec.insert_samples(self._conn, drive_id, rows)
+
+    def insert_pair(self, drive_id: int, t_s: float, frame: str, left: dict, right: dict) -> tuple[int, bool]:
+        return rec.insert_pair(self._conn, drive_id, t_s, frame, left, right)
+
+    def insert_single_image(self, drive_id: int, image: dict) -> tuple[int, bool]:
+        return rec.insert_single_image(self._conn, drive_id, image)
+
+    def set_current_pose(self, image_id: int, source: str, T_enu_from_cam, covariance, note: str | None,
+                         lat_deg: float, lon_deg: float, h_m: float) -> int:
+        return rec.set_current_pose(self._conn, image_id, source, T_enu_from_cam, covariance, note,
+                                    lat_deg, lon_deg, h_m)
+
+    def insert_terrain_map(self, drive_id: int, path: str, fmt: str, crs: str | None, points: int,
+                           pairs_used: int, report: dict) -> int:
+        return rec.insert_terrain_map(self._conn, drive_id, path, fmt, crs, points, pairs_used, report)
+
+    def insert_ingest_run(self, drive_id: int, started_at: str, stored: int, skipped: int, report: dict) -> int:
+        return rec.insert_ingest_run(self._conn, drive_id, started_at, stored, skipped, report)
+
+    def insert_adjustment_run(self, drive_id: int, rig_id: int, options: dict, report: dict, applied: bool,
+                              mount: dict | None = None) -> int:
+        return rec.insert_adjustment_run(self._conn, drive_id, rig_id, options, report, applied, mount)
+
+    def insert_token(self, name: str, role: str, sha256_hex: str) -> int:
+        return rec.insert_token(self._conn, name, role, sha256_hex)
+
+    def revoke_token(self, name: str) -> bool:
+        return rec.revoke_token(self._conn, name)
+
+    def put_features(self, image_id: int, kp, desc, max_side_px: int = 0) -> None:
+        rec.put_features(self._conn, image_id, kp, desc, max_side_px)
+
+    def put_landmarks(self, image_id: int, keypoint_index, xyz_enu, covariance) -> None:
+        rec.put_landmarks(self._conn, image_id, keypoint_index, xyz_enu, covariance)
+
+    def put_vector(self, image_id: int, vocabulary: str, vector) -> None:
+        rec.put_vector(self._conn, image_id, vocabulary, vector)
+
+
+_same_doc(_PgReads, _Reads)
+_same_doc(PostgresTransaction, Transaction)
+
+
+class PostgresStore(_PgReads):
+    """A mri3d database on a PostgreSQL/PostGIS server (``url``) with its image files under ``images_dir``.
+
+    ``create=False`` refuses a database without mri3d's tables; otherwise pending migrations are applied
+    (once per process and URL). Also ``location`` (the URL without password), ``images_dir``,
+    ``blob_path(sha256, suffix)`` and ``put_file(data, suffix)`` as on the SQLite store."""
+
+    blob_path = Store.blob_path  # the same content-addressed layout as SQLite's <db>.images/
+    put_file = Store.put_file
+
+    def __init__(self, url: str, images_dir: str | os.PathLike, create: bool = True, timeout_s: float = 30.0):
+        self.location = redact(url)
+        self.images_dir = Path(images_dir).resolve()
+        self.__conn = None
+        try:
+            self._pool = _pool_for(url)
+            self.__conn = self._pool.pool.getconn(timeout=timeout_s)
+        except (psycopg.Error, OSError) as exc:
+            raise DatabaseError(f"cannot open database {self.location}: {_message(exc)}") from exc
+        try:
+            if not self._pool.migrated:
+                self._migrate(create)
+        except BaseException:
+            self.close()
+            raise
+
+    def _migrate(self, create: bool) -> None:
+        try:
+            if not create and not pg_schema.applied(self.__conn):
+                raise DatabaseError(f"no mri3d database at {self.location} (ingest a drive first, or check --db)")
+            if pg_schema.pending(self.__conn):
+                pg_schema.migrate(self.__conn, now_iso())
+        except psycopg.Error as exc:
+            raise DatabaseError(f"cannot migrate database {self.location}: {_message(exc)}") from exc
+        self._pool.migrated = True
+
+    @property
+    def _conn(self):
+        if self.__conn is None:
+            raise DatabaseError(f"the store of {self.location} is closed")
+        return self.__conn
+
+    def close(self) -> None:
+        """Give the connection back to the pool (idempotent)."""
+        conn, self.__conn = self.__conn, None
+        if conn is not None:
+            self._pool.pool.putconn(conn)
+
+    def __enter__(self) -> "PostgresStore":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    @contextlib.contextmanager
+    def write(self) -> Iterator[PostgresTransaction]:
+        """One write transaction that takes the write lock first (``pg_advisory_xact_lock``): yields a
+        :class:`PostgresTransaction`; commits when the block ends, rolls everything back if it raises."""
+        conn = self._conn
+        try:
+            with conn.transaction():
+                conn.execute("SELECT pg_advisory_xact_lock(%s)", [pg_schema.WRITE_LOCK])
+                tx = PostgresTransaction(conn)
+                try:
+                    yield tx
+                finally:
+                    tx._open = False
+        except psycopg.Error as exc:
+            raise DatabaseError(_message(exc)) from exc
