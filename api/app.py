@@ -1,12 +1,24 @@
 """The HTTP API: an APIFlask application factory and the ``/api/v1`` blueprint.
 
 Views parse and validate the request, call one ``mri3d.catalog`` function and
-serialise its dict; there is no math and no SQL here. One ``Store`` is opened
-per request on ``flask.g`` and closed at teardown. Errors are RFC 9457
-problem+json (``mri3d.api.problems``).
+serialise its dict; there is no math and no SQL here. The store comes from
+``mri3d.api.context`` (an SQLite store per server thread, a pooled PostgreSQL
+store per request). Errors are RFC 9457 problem+json (``mri3d.api.problems``).
+Heavy endpoints (audits, relocalisation) run in a bounded, niced process pool
+(``mri3d.api.heavy``).
 
-Config: ``DB_PATH`` (default ``$MRI3D_DB``, else ``./mri3d.sqlite``),
-``MAX_CONTENT_LENGTH`` (bytes, default 32 MiB).
+Config: ``DB_PATH`` (path or ``postgresql://`` URL; default ``$MRI3D_DB``, else
+``./mri3d.sqlite``), ``IMAGES_DIR`` (default ``$MRI3D_IMAGES_DIR``, else None:
+SQLite's folder beside the file), ``MAX_CONTENT_LENGTH`` (bytes, default 32 MiB),
+``PUBLIC_URL`` (the origin clients use, ``https://host[:port]``, for the ``next``
+links; ``""``: links relative to the server's root; None (the library default,
+for tests and embedding): from the request's Host header, which a client
+controls -- ``mri3d serve`` never leaves it None), the heavy pool's
+``HEAVY_PROCESSES`` / ``HEAVY_QUEUE`` / ``HEAVY_TIMEOUT_S`` / ``HEAVY_NICE`` /
+``AUDIT_CACHE_DIR`` (``mri3d.api.heavy``), ``PROXY_HOPS`` and
+``FORWARDED_ALLOW_IPS`` (X-Forwarded-* trusted from those peers only; 0 hops:
+never). Every response names the worker process that answered it in
+``X-Mri3d-Worker`` (its pid).
 """
 
 from __future__ import annotations
@@ -19,8 +31,10 @@ from flask import current_app, request, send_file, url_for
 from marshmallow import RAISE
 
 from mri3d import catalog
-from mri3d.api import audit_views, measure_views, problems, relocalize_views, terrain_views, web_views
-from mri3d.api.context import close_store, get_store, stored_id
+from mri3d.api import (audit_views, auth, heavy, measure_views, pose_views, problems, relocalize_views,
+                       terrain_views, web_views)
+from mri3d.api.context import close_store, discard_thread_store, get_store, stored_id
+from mri3d.api.proxy import TrustedProxyFix
 from mri3d.api.schemas import CrsQuery, Health, Image, ImagePage, Pair, PairPage, PairsQuery, Problem
 from mri3d.errors import StorageError
 
@@ -74,7 +88,10 @@ def next_page_url(page: dict) -> str | None:
         return None
     args = request.args.to_dict(flat=True)
     args.update(offset=offset, limit=page["limit"])
-    return url_for(request.endpoint, _external=True, **args)
+    public_url = current_app.config.get("PUBLIC_URL")
+    if public_url is None:
+        return url_for(request.endpoint, _external=True, **args)
+    return public_url.rstrip("/") + url_for(request.endpoint, _external=False, **args)
 
 
 @bp.get("/pairs")
@@ -162,7 +179,12 @@ def create_app(test_config: dict | None = None) -> APIFlask:
     app.description = CONVENTIONS
     app.config.from_mapping(
         DB_PATH=os.environ.get("MRI3D_DB", "mri3d.sqlite"),
+        IMAGES_DIR=os.environ.get("MRI3D_IMAGES_DIR") or None,
+        PUBLIC_URL=None,
+        PROXY_HOPS=0,
+        FORWARDED_ALLOW_IPS="127.0.0.1,::1",
         MAX_CONTENT_LENGTH=32 * 1024 * 1024,
+        REQUIRE_TOKEN_FOR_READS=False,  # mri3d.api.auth: reads need a live token when true
         VALIDATION_ERROR_STATUS_CODE=400,
         VALIDATION_ERROR_DESCRIPTION="Invalid input",
         VALIDATION_ERROR_SCHEMA=Problem,
@@ -177,6 +199,21 @@ def create_app(test_config: dict | None = None) -> APIFlask:
     app.register_blueprint(terrain_views.bp)
     app.register_blueprint(relocalize_views.bp)
     app.register_blueprint(web_views.bp)
+    app.register_blueprint(pose_views.bp)
     app.teardown_appcontext(close_store)
     problems.register(app)
+    auth.register(app)  # bearer tokens before every request; the security scheme in the OpenAPI document
+    heavy.register(app, create_app)
+    app.after_request(_after_request)
+    if app.config["PROXY_HOPS"]:
+        app.wsgi_app = TrustedProxyFix(app.wsgi_app, app.config["PROXY_HOPS"], app.config["FORWARDED_ALLOW_IPS"])
     return app
+
+
+def _after_request(response):
+    """Name the worker process; a storage failure drops this thread's store (reopened by the next request)."""
+    response.headers["X-Mri3d-Worker"] = str(os.getpid())
+    if (response.status_code == 503 and response.mimetype == problems.MEDIA_TYPE
+            and b"storage-unavailable" in response.get_data()):
+        discard_thread_store()
+    return response

@@ -8,9 +8,19 @@ image decoding). Reports the answered fraction, the refusal reasons, medians, p9
 Middlebury Motorcycle check points (the `mri3d accuracy` path, as tests/measure/test_accuracy.py builds them):
 ``--checkpoints`` random textured non-occluded left pixels per seed, their true 3D points from the
 GT disparity; per seed the answered count, mean/median NEES, the fraction under the 99 % chi-square(3)
-bound (11.34) and the blunders (3D error > 0.1 m). Run from the repository root:
+bound (11.34) and the blunders (3D error > 0.1 m).
 
-    python bench/measure.py [--points 40] [--out bench/results/measure.json]
+HTTP (``--sections http``): the server started as a user starts it (``mri3d serve --workers 2`` on a free
+port, access log on) on the demo data, SQLite and PostgreSQL (a throwaway cluster, tests/pgcluster.py;
+skipped when the binaries are missing), measured in ONE run per backend: ``/health`` p50 with one client
+(one kept-alive connection, sequential), ``/measure/point`` with automatic matching p50 with one client over
+a fixed seeded set of pixels on the stored pairs (after a warm-up: the workers' caches filled), then
+requests/s with 8 clients for both (wrk with a Lua script when installed, else Python keep-alive threads;
+the JSON says which). Targets (issue 14): measure p50 / health p50 <= 2, measure requests/s with 8 clients
+on 2 workers >= 500. Sections not run keep their previous results in the output file. Run from the
+repository root:
+
+    python bench/measure.py [--sections karlsruhe,middlebury,http] [--points 40] [--out bench/results/measure.json]
 """
 
 from __future__ import annotations
@@ -38,6 +48,17 @@ from mri3d.ingest.manifest import load_manifest  # noqa: E402
 from mri3d.measure import rays  # noqa: E402
 from mri3d.measure.accuracy import accuracy_table, checkpoints_from  # noqa: E402
 from mri3d.sources.middlebury import checkpoints_from_ground_truth, manifest_from_pair  # noqa: E402
+
+from bench.http_server import (  # noqa: E402
+    Server,
+    backend,
+    measure_calls,
+    percentiles_ms,
+    provenance,
+    python_throughput,
+    sequential,
+    throughput,
+)
 
 MOTORCYCLE = ROOT / "fixtures" / "middlebury" / "motorcycle"
 CHI2_3_99 = 11.34
@@ -115,20 +136,81 @@ def middlebury(work: Path, n: int, seeds: list[int]) -> dict:
             "runs": runs}
 
 
+HEALTH = ("GET", "/api/v1/health", None)
+TARGET_P50_RATIO = 2.0
+TARGET_MEASURE_RPS = 500.0
+
+
+def http_section(work: Path, backend_name: str, workers: int, single: int, duration_s: float) -> dict:
+    """/health and /measure/point over HTTP on one server: p50 with one client, requests/s with 8 clients."""
+    with backend(backend_name, work) as (db, images_dir):
+        if db is None:
+            return {"skipped": images_dir}
+        server = Server(db, images_dir, workers=workers, log=work / f"serve-{backend_name}.log")
+        try:
+            calls = measure_calls()
+            python_throughput(server, calls, 8, 3.0)  # warm-up: both workers decode and rectify every pair
+            h_times, _ = sequential(server, [HEALTH] * single)
+            m_times, m_status = [], []
+            while len(m_times) < single:
+                t, st = sequential(server, calls)
+                m_times += t
+                m_status += st
+            answered = [t for t, st in zip(m_times, m_status) if st == 200]
+            h_tp = throughput(server, [HEALTH], 8, duration_s)
+            m_tp = throughput(server, calls, 8, duration_s)
+        finally:
+            server.stop()
+    h50, m50 = float(np.median(h_times)), float(np.median(m_times))
+    out = {
+        "backend": backend_name, "workers": workers, "threads": 4,
+        "measure_requests": f"{len(calls)} seeded left pixels (10 pairs x 20, u 40-1300, v 40-330), automatic "
+                            "matching; cycled",
+        "single_client": {"health_ms": percentiles_ms(h_times), "measure_ms": percentiles_ms(m_times),
+                          "measure_answered_200_ms": percentiles_ms(answered),
+                          "measure_statuses": {str(k): m_status.count(k) for k in sorted(set(m_status))}},
+        "clients_8": {"health": h_tp, "measure": m_tp},
+        "ratio_measure_p50_over_health_p50": m50 / h50,
+        "ratio_measure_answered_p50_over_health_p50": float(np.median(answered)) / h50 if answered else None,
+        "measure_requests_per_s_8_clients": m_tp["requests_per_s"],
+        "targets": {"p50_ratio_max": TARGET_P50_RATIO, "measure_requests_per_s_min": TARGET_MEASURE_RPS},
+    }
+    out["meets_p50_ratio"] = out["ratio_measure_p50_over_health_p50"] <= TARGET_P50_RATIO
+    out["meets_requests_per_s"] = m_tp["requests_per_s"] >= TARGET_MEASURE_RPS
+    print(f"[bench] HTTP {backend_name}: health p50 {h50 * 1e3:.2f} ms, measure p50 {m50 * 1e3:.2f} ms "
+          f"(ratio {m50 / h50:.2f}); 8 clients: health {h_tp['requests_per_s']:.0f}/s, measure "
+          f"{m_tp['requests_per_s']:.0f}/s ({m_tp['tool']})", file=sys.stderr)
+    return out
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--points", type=int, default=40, help="Karlsruhe points per pair")
     parser.add_argument("--checkpoints", type=int, default=200, help="Middlebury check points per seed")
     parser.add_argument("--seeds", default="1,2,3,4", help="Middlebury check-point seeds")
     parser.add_argument("--out", default=str(ROOT / "bench" / "results" / "measure.json"))
+    parser.add_argument("--sections", default="karlsruhe,middlebury,http",
+                        help="comma-separated: karlsruhe, middlebury, http (the others keep their previous results)")
+    parser.add_argument("--backends", default="sqlite,postgresql", help="HTTP section: sqlite, postgresql")
+    parser.add_argument("--workers", type=int, default=2, help="HTTP section: mri3d serve --workers")
+    parser.add_argument("--single", type=int, default=400, help="HTTP section: sequential requests per endpoint")
+    parser.add_argument("--duration", type=float, default=10.0, help="HTTP section: seconds per 8-client run")
     args = parser.parse_args()
+    sections = set(args.sections.split(","))
     work = Path(tempfile.mkdtemp(prefix="mri3d-bench-measure-"))
-    result = {
-        "machine": {"cpu_count": os.cpu_count(), "python": platform.python_version(), "platform": platform.platform()},
-        "stereo_match_sha256": hashlib.sha256((ROOT / "mri3d" / "vision" / "stereo_match.py").read_bytes()).hexdigest(),
-        "karlsruhe": karlsruhe(work, args.points),
-        "middlebury_checkpoints": middlebury(work, args.checkpoints, [int(s) for s in args.seeds.split(",")]),
-    }
+    out = Path(args.out)
+    result = json.loads(out.read_text()) if out.exists() else {}
+    result.update(provenance())
+    result["machine"] = {**result["machine"], "cpu_count": os.cpu_count(), "python": platform.python_version()}
+    result["stereo_match_sha256"] = hashlib.sha256((ROOT / "mri3d" / "vision" / "stereo_match.py").read_bytes()
+                                                   ).hexdigest()
+    if "karlsruhe" in sections:
+        result["karlsruhe"] = karlsruhe(work, args.points)
+    if "middlebury" in sections:
+        result["middlebury_checkpoints"] = middlebury(work, args.checkpoints, [int(s) for s in args.seeds.split(",")])
+    if "http" in sections:
+        result["http"] = {name: http_section(work, name, args.workers, args.single, args.duration)
+                          for name in args.backends.split(",")}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(result, indent=1))
     print(json.dumps(result, indent=1))

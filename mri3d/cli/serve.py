@@ -1,28 +1,172 @@
-"""Command line: ``mri3d serve``, the composition root: the only module of mri3d that imports the HTTP app."""
+"""Command line: ``mri3d serve``, the composition root: the only module of mri3d that imports the HTTP app.
+
+The API is served by gunicorn: ``--workers`` processes (each with its own app,
+caches, heavy pool and relocalisation index), each answering ``--threads``
+requests at a time (gthread workers). Before the workers fork, the database is
+migrated and the relocalisation index built once (the workers' heavy processes
+then load it from the database and rebuild it only when images arrive:
+``mri3d.relocalize.retrieval`` keys it on ``retrieval_generation``). The port is
+tried first, so a port in use (or one that cannot be bound) is a one-line error
+before any worker starts. One access-log line per request goes to stdout
+(``--no-access-log`` to silence it).
+"""
 
 from __future__ import annotations
 
+import os
+import socket
+from urllib.parse import urlsplit
+
 import click
 
+from mri3d.cli import common
 from mri3d.cli.common import db_option, main, open_store, reports_errors
+from mri3d.cli.tokens import exposure_warning
+from mri3d.errors import InputError
+
+ACCESS_LOG_FORMAT = '%(h)s %(t)s "%(r)s" %(s)s %(b)s %(M)sms %(p)s'
+"""One line a request: peer, time, request line, status, bytes, duration in milliseconds, worker pid."""
+
+WILDCARD_HOSTS = ("0.0.0.0", "::", "")
 
 
 @main.command("serve")
 @db_option
 @click.option("--host", default="127.0.0.1", show_default=True, help="Interface to bind; loopback unless told.")
-@click.option("--port", default=8000, show_default=True)
-@click.option("--threads", default=4, show_default=True)
+@click.option("--port", type=click.IntRange(1, 65535), default=8000, show_default=True)
+@click.option("--workers", type=click.IntRange(1, 64), default=1, show_default=True,
+              help="Worker processes (gunicorn); about one per CPU core.")
+@click.option("--threads", type=click.IntRange(1, 256), default=4, show_default=True,
+              help="Requests each worker answers at a time (threads of one process: they share its caches).")
+@click.option("--timeout", type=click.IntRange(1, 86400), default=120, show_default=True,
+              help="Seconds: a worker that stops responding this long is restarted, and the time budget of a "
+                   "heavy request (audits, relocalisation) unless --heavy-timeout.")
+@click.option("--heavy-processes", type=click.IntRange(0, 32), default=1, show_default=True,
+              help="Niced processes per worker that run the heavy requests (0: in the request thread).")
+@click.option("--heavy-queue", type=click.IntRange(0, 10000), default=4, show_default=True,
+              help="Heavy requests that may wait per worker; one more is answered 503 with Retry-After.")
+@click.option("--heavy-timeout", type=click.FloatRange(min=0.1), default=None,
+              help="Seconds a heavy request may take, waiting included (503 past it). [default: --timeout]")
+@click.option("--public-url", default=None,
+              help="The origin clients reach the server at (https://host[:port]), for the `next` links. Default: "
+                   "http://HOST:PORT, or links relative to the server's root behind a proxy or on a wildcard host.")
+@click.option("--proxy-hops", type=click.IntRange(0, 10), default=0, show_default=True,
+              help="Reverse proxies in front that set X-Forwarded-For/-Proto/-Host/-Port/-Prefix (0: trust none).")
+@click.option("--forwarded-allow-ips", default="127.0.0.1,::1", show_default=True,
+              help="Peers whose X-Forwarded-* headers are trusted (comma-separated; '*': any) when --proxy-hops > 0.")
+@click.option("--access-log/--no-access-log", default=True, show_default=True,
+              help="One line per request on stdout.")
+@click.option("--require-token-for-reads", is_flag=True,
+              help="Reads need a live token too (any role); writes always need an editor token.")
 @reports_errors
-def serve(db_path, host, port, threads):
-    """Serve the HTTP API under waitress."""
-    import waitress
-
-    from mri3d.api.app import create_app
-
-    with open_store(db_path) as store:  # create and migrate before the first request
+def serve(db_path, host, port, workers, threads, timeout, heavy_processes, heavy_queue, heavy_timeout, public_url,
+          proxy_hops, forwarded_allow_ips, access_log, require_token_for_reads):
+    """Serve the HTTP API with gunicorn (--workers processes x --threads threads)."""
+    location = db_path if "://" in str(db_path) else os.path.abspath(db_path)
+    images_dir = _images_dir()
+    check_port_free(host, port)
+    with open_store(db_path) as store:  # create and migrate before the workers fork
         from mri3d.relocalize.retrieval import index_for
 
         index_for(store)  # build the relocalisation index now, not in the first query (4 s at 10,000 images)
-    click.echo(f"mri3d: serving {db_path} on http://{host}:{port}/api/v1/ (OpenAPI: /api/v1/openapi.json; "
-               f"the measuring page: http://{host}:{port}/)")
-    waitress.serve(create_app({"DB_PATH": db_path}), host=host, port=port, threads=threads)
+        warning = exposure_warning(store, host)
+    if warning:
+        click.echo(warning, err=True)
+    config = {
+        "DB_PATH": location, "IMAGES_DIR": images_dir, "REQUIRE_TOKEN_FOR_READS": require_token_for_reads,
+        "PUBLIC_URL": public_origin(public_url, host, port, proxy_hops),
+        "PROXY_HOPS": proxy_hops, "FORWARDED_ALLOW_IPS": forwarded_allow_ips,
+        "HEAVY_PROCESSES": heavy_processes, "HEAVY_QUEUE": heavy_queue,
+        "HEAVY_TIMEOUT_S": float(heavy_timeout if heavy_timeout is not None else timeout),
+        "HEAVY_WARM_INDEX": True,
+    }
+    url = f"http://{_url_host(host)}:{port}"
+    click.echo(f"mri3d: serving {db_path} on {url}/api/v1/ with {workers} worker(s) x {threads} thread(s) "
+               f"(OpenAPI: /api/v1/openapi.json; the measuring page: {url}/)")
+    options = {
+        "bind": f"{_url_host(host)}:{port}", "workers": workers, "threads": threads, "worker_class": "gthread",
+        "timeout": timeout, "graceful_timeout": min(timeout, 30), "keepalive": 5,
+        "accesslog": "-" if access_log else None, "access_log_format": ACCESS_LOG_FORMAT, "errorlog": "-",
+        "loglevel": "info", "secure_scheme_headers": {},  # X-Forwarded-*: api/proxy.py, from trusted peers only
+        "forwarded_allow_ips": forwarded_allow_ips, "proc_name": "mri3d",
+    }
+    import mri3d.api.app  # noqa: F401  imported once here: the forked workers only build their app (~50 ms)
+
+    Mri3dServer(config, options).run()
+
+
+def _images_dir() -> str | None:
+    getter = getattr(common, "images_dir", None)
+    value = getter() if getter is not None else None
+    return value or os.environ.get("MRI3D_IMAGES_DIR") or None
+
+
+def _url_host(host: str) -> str:
+    return f"[{host}]" if ":" in host else host
+
+
+def check_port_free(host: str, port: int) -> None:
+    """Bind ``host:port`` once (as gunicorn will, with SO_REUSEADDR); InputError naming --port if it cannot."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    try:
+        infos = socket.getaddrinfo(host or None, port, family, socket.SOCK_STREAM)
+    except socket.gaierror as exc:
+        raise InputError(f"cannot resolve {host!r}: {exc.strerror}", "host") from None
+    with socket.socket(infos[0][0], socket.SOCK_STREAM) as sock:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            sock.bind(infos[0][4])
+        except OSError as exc:
+            reason = "already in use" if exc.errno == 98 else (exc.strerror or str(exc))
+            raise InputError(f"cannot listen on {_url_host(host)}:{port}: {reason}", "port") from None
+
+
+def public_origin(public_url: str | None, host: str, port: int, proxy_hops: int) -> str:
+    """The app's PUBLIC_URL: the given origin (checked), else http://host:port, else "" (relative links)."""
+    if public_url is not None:
+        parts = urlsplit(public_url)
+        if parts.scheme not in ("http", "https") or not parts.hostname or parts.query or parts.fragment \
+                or parts.path not in ("", "/"):
+            raise InputError("must be an origin such as https://mri3d.example.org or http://host:8000 (no path)",
+                             "public_url")
+        return f"{parts.scheme}://{parts.netloc}"
+    if proxy_hops or host in WILDCARD_HOSTS:
+        return ""  # the host clients use is not known here: links relative to the server's root
+    return f"http://{_url_host(host)}:{port}"
+
+
+def _gunicorn_base():
+    from gunicorn.app.base import BaseApplication
+
+    return BaseApplication
+
+
+class Mri3dServer(_gunicorn_base()):
+    """gunicorn with mri3d's app factory: each worker builds its own app after the fork."""
+
+    def __init__(self, app_config: dict, options: dict):
+        self.app_config = app_config
+        self.options = options
+        super().__init__()
+
+    def load_config(self):
+        for key, value in self.options.items():
+            if value is not None:
+                self.cfg.set(key, value)
+
+    def load(self):
+        return worker_app(self.app_config)
+
+
+def worker_app(config: dict):
+    """The app of one worker process, OpenCV single-threaded (the workers and threads are the parallelism).
+
+    The worker's heavy processes start with its first heavy request (a second or two: they import mri3d),
+    not at boot, so that starting the server does not compete with its first cheap requests.
+    """
+    import cv2
+
+    from mri3d.api.app import create_app
+
+    cv2.setNumThreads(1)
+    return create_app(config)

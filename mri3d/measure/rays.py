@@ -27,6 +27,7 @@ from mri3d.db.store import SUFFIXES, Store
 from mri3d.errors import GeometryError, InputError, NotFoundError, StorageError
 from mri3d.frames.geodesy import LocalFrame, crs_from_geodetic, transformation_description
 from mri3d.frames.rotations import skew
+from mri3d.measure.cache import GRAY_IMAGES, RECTIFIED_PAIRS
 from mri3d.vision.rectification import PairRectification, rectification_for_pair, undistorted_pixels
 from mri3d.vision.stereo_match import match_point
 
@@ -49,18 +50,25 @@ class StoredCamera:
     covariance: np.ndarray  # (6, 6) (e, n, u, theta_e, theta_n, theta_u)
     path: str
     project_id: int
+    pose_id: int | None = None    # the current pose's row id (a new pose is a new id: the caches' key)
+    camera_id: int | None = None  # the camera (intrinsics) row id
 
 
-def load_camera(store: Store, image_id: int) -> StoredCamera:
+def load_camera(store: Store, image_id: int, pair_id: int | None = None) -> StoredCamera:
+    """The stored image ``image_id`` with its current pose; ``pair_id``: its pair when the caller knows it
+    (saves the lookup)."""
     row = store.get_image(check_id(image_id, "image_id"))
     if row is None:
         raise NotFoundError(f"no image with id {image_id}", "image_id")
-    pair = store.pair_of_image(image_id)
+    if pair_id is None:
+        pair = store.pair_of_image(image_id)
+        pair_id = pair["id"] if pair else None
     return StoredCamera(
-        image_id=row["id"], pair_id=pair["id"] if pair else None, K=np.array(row["K"]), dist=np.array(row["dist"]),
+        image_id=row["id"], pair_id=pair_id, K=np.array(row["K"]), dist=np.array(row["dist"]),
         size_px=(row["width_px"], row["height_px"]), rectified=bool(row["rectified"]),
         T_enu_from_cam=np.array(row["T_enu_from_cam"]), covariance=np.array(row["pose_covariance"]),
-        path=str(store.blob_path(row["blob_sha256"], SUFFIXES[row["media_type"]])), project_id=row["project_id"])
+        path=str(store.blob_path(row["blob_sha256"], SUFFIXES[row["media_type"]])), project_id=row["project_id"],
+        pose_id=row.get("pose_id"), camera_id=row.get("camera_id"))
 
 
 def check_pixel(camera: StoredCamera, px, field_name: str) -> np.ndarray:
@@ -79,9 +87,18 @@ def check_pixel(camera: StoredCamera, px, field_name: str) -> np.ndarray:
 
 
 def read_gray(camera: StoredCamera) -> np.ndarray:
+    """The stored image in grey (uint8 or uint16 as stored), decoded once per process (``mri3d.measure.cache``).
+
+    The array is shared between requests: read it, never write into it.
+    """
+    return GRAY_IMAGES.get_or_compute(camera.path, lambda: _decode_gray(camera))
+
+
+def _decode_gray(camera: StoredCamera) -> np.ndarray:
     image = cv2.imread(camera.path, cv2.IMREAD_GRAYSCALE)
     if image is None:
         raise StorageError(f"the file of image {camera.image_id} cannot be read from the image store")
+    image.setflags(write=False)
     return image
 
 
@@ -155,14 +172,15 @@ def measure_in_pair(store: Store, pair_id: int, left_px, right_px=None, sigma_px
     row = store.get_pair(check_id(pair_id, "pair_id"))
     if row is None:
         raise NotFoundError(f"no pair with id {pair_id}", "pair_id")
-    left, right = load_camera(store, row["left_image_id"]), load_camera(store, row["right_image_id"])
+    left, right = (load_camera(store, row["left_image_id"], row["id"]),
+                   load_camera(store, row["right_image_id"], row["id"]))
     uv_left = check_pixel(left, left_px, "left_px")
     sigma = _check_sigma(sigma_px)
-    rect = pair_rectification(left, right)
+    rect = cached_rectification(left, right)
     uv_left_rect = rect.rect_from_raw("left", uv_left[None])[0]
     extra: dict = {}
     if right_px is None:
-        left_img, right_img = rect.rectify_image("left", read_gray(left)), rect.rectify_image("right", read_gray(right))
+        left_img, right_img = rectified_images(left, right)
         max_disparity = (rect.K_rect[0, 0] * rect.baseline_m / MIN_RANGE_M
                          + abs(rect.K_left[0, 2] - rect.K_right[0, 2]) * rect.identity)
         try:
@@ -193,6 +211,36 @@ def pair_rectification(left: StoredCamera, right: StoredCamera) -> PairRectifica
     T_left_from_right = np.linalg.inv(left.T_enu_from_cam) @ right.T_enu_from_cam
     return rectification_for_pair(left.K, left.dist, right.K, right.dist, left.size_px, T_left_from_right,
                                   left.rectified and right.rectified)
+
+
+def _pair_key(left: StoredCamera, right: StoredCamera, what: str) -> tuple:
+    """The cache key of a pair's rectification: what it is computed from, by value.
+
+    Both files (content-addressed paths), intrinsics, distortion, sizes, flags and current poses
+    (``T_enu_from_cam`` bytes, and the pose ids): an adjusted, resected or restored pose changes the key, and
+    two databases (or one recreated at the same path) can never share an entry by accident.
+    """
+    return (what,) + tuple((c.path, c.pose_id, c.camera_id, c.size_px, c.rectified, c.K.tobytes(), c.dist.tobytes(),
+                            c.T_enu_from_cam.tobytes()) for c in (left, right))
+
+
+def cached_rectification(left: StoredCamera, right: StoredCamera) -> PairRectification:
+    """:func:`pair_rectification`, computed once per process for the pair's current cameras and poses."""
+    return RECTIFIED_PAIRS.get_or_compute(_pair_key(left, right, "rectification"),
+                                          lambda: pair_rectification(left, right))
+
+
+def rectified_images(left: StoredCamera, right: StoredCamera) -> tuple[np.ndarray, np.ndarray]:
+    """Both grey images of a pair rectified (read-only arrays), once per process for its cameras and poses."""
+    def compute():
+        rect = cached_rectification(left, right)
+        images = (rect.rectify_image("left", read_gray(left)), rect.rectify_image("right", read_gray(right)))
+        rect._maps.clear()  # the remap maps (8 bytes a pixel a side) are not needed once both images are done
+        for image in images:
+            image.setflags(write=False)
+        return images
+
+    return RECTIFIED_PAIRS.get_or_compute(_pair_key(left, right, "images"), compute)
 
 
 def measure_observations(store: Store, observations: list[dict], sigma_px=None) -> PointMeasurement:

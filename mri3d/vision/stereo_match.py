@@ -169,6 +169,7 @@ redone for a very different camera.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -275,13 +276,18 @@ def _gray(patch: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(patch, dtype=np.float32)
 
 
+@functools.lru_cache(maxsize=64)
 def gaussian_mask(window_px: int, weight_sigma_px: float) -> np.ndarray | None:
-    """The matchTemplate mask whose square is a Gaussian of sigma ``weight_sigma_px`` (None: unweighted)."""
+    """The matchTemplate mask whose square is a Gaussian of sigma ``weight_sigma_px`` (None: unweighted).
+
+    Computed once per (size, sigma) and shared: the array is read-only.
+    """
     if weight_sigma_px == 0:
         return None
     r = np.arange(window_px, dtype=np.float64) - window_px // 2
-    m = np.exp(-(r[:, None] ** 2 + r[None, :] ** 2) / (4.0 * weight_sigma_px ** 2))
-    return m.astype(np.float32)
+    m = np.exp(-(r[:, None] ** 2 + r[None, :] ** 2) / (4.0 * weight_sigma_px ** 2)).astype(np.float32)
+    m.setflags(write=False)
+    return m
 
 
 # ---- the match ----------------------------------------------------------------------------
@@ -708,21 +714,35 @@ class _Resampler:
         region = _gray(right[self.r0:min(int(y) + half + 1, hR), self.c0:min(int(x) + half + 1, wR)])
         self.coeffs = ndimage.spline_filter(region.astype(np.float64), order=3, mode="mirror")
 
-    def patch(self, x: float, y: float, hw: int) -> np.ndarray:
+    def patches(self, xs: np.ndarray, ys: np.ndarray, hw: int) -> np.ndarray:
+        """(n, 2 hw + 1, 2 hw + 1) windows centred on the n points (xs, ys) of the right image, in one call."""
         g = np.arange(-hw, hw + 1, dtype=np.float64)
-        rows, cols = np.meshgrid(y - self.r0 + g, x - self.c0 + g, indexing="ij")
-        out = ndimage.map_coordinates(self.coeffs, [rows, cols], order=3, mode="mirror", prefilter=False)
-        return out.astype(np.float32)
+        rows = (np.asarray(ys, dtype=np.float64) - self.r0)[:, None, None] + g[None, :, None]
+        cols = (np.asarray(xs, dtype=np.float64) - self.c0)[:, None, None] + g[None, None, :]
+        rows, cols = np.broadcast_arrays(rows, cols)
+        return ndimage.map_coordinates(self.coeffs, [rows, cols], order=3, mode="mirror", prefilter=False)
 
 
 def _ncc_around(resampler: _Resampler, template: np.ndarray, mask, x: float, y: float, two_d: bool,
                 h: float) -> np.ndarray:
-    """NCC of the template at (x, y) + h {-1, 0, 1}^2 (or h {-1, 0, 1} x {0}) of the right image."""
+    """NCC of the template at (x, y) + h {-1, 0, 1}^2 (or h {-1, 0, 1} x {0}) of the right image.
+
+    The same weighted NCC as ``cv2.matchTemplate(..., TM_CCOEFF_NORMED, mask)`` (products weighted by
+    ``mask**2``, means by ``mask``), evaluated for the 9 (or 3) resampled windows at once, in float64.
+    """
     hw = template.shape[0] // 2
     offsets_v = (-h, 0.0, h) if two_d else (0.0,)
-    f = np.empty((len(offsets_v), 3))
-    for a, dv in enumerate(offsets_v):
-        for b, du in enumerate((-h, 0.0, h)):
-            patch = resampler.patch(x + du, y + dv, hw)
-            f[a, b] = float(cv2.matchTemplate(patch, template, cv2.TM_CCOEFF_NORMED, mask=mask)[0, 0])
-    return _valid_ncc(f)
+    dv, du = np.meshgrid(np.array(offsets_v), np.array((-h, 0.0, h)), indexing="ij")
+    patches = resampler.patches(x + du.ravel(), y + dv.ravel(), hw)
+    return _valid_ncc(_weighted_ncc_of_patches(patches, template, mask).reshape(dv.shape))
+
+
+def _weighted_ncc_of_patches(patches: np.ndarray, template: np.ndarray, mask) -> np.ndarray:
+    """(n,) masked TM_CCOEFF_NORMED of the template against each of the (n, h, w) windows (NaN when flat)."""
+    T = template.astype(np.float64)
+    M = np.ones_like(T) if mask is None else mask.astype(np.float64)
+    t = M * (T - (M * T).sum() / M.sum())                                        # M (T - a)
+    P = patches.astype(np.float64)
+    q = M * (P - (np.tensordot(P, M, axes=2) / M.sum())[:, None, None])          # M (I - b), per window
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.tensordot(q, t, axes=2) / np.sqrt((q * q).sum(axis=(1, 2)) * (t * t).sum())
