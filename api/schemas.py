@@ -1,15 +1,81 @@
 """Request and response schemas of the HTTP API (marshmallow, via APIFlask).
 
-They parse query strings and document the JSON that ``mri3d.catalog`` builds;
-they hold no rule of their own beyond types. Ranges (latitudes, radius, limit)
-are checked once, by ``catalog.PairQuery``. Units are in the field names
-(``_deg``, ``_m``, ``_px``, ``_s``); frames as in DESIGN.md.
+They parse query strings and document the JSON that ``mri3d.catalog`` builds.
+Every rule of a single field (type, range, pattern) is here, so the OpenAPI
+document states it and a request breaking it is a 400; rules across fields
+(``near`` needs ``radius_m``, a box's min <= max) stay with
+``catalog.PairQuery`` (a 422). Units are in the field names (``_deg``, ``_m``,
+``_px``, ``_s``); frames as in DESIGN.md.
 """
 
 from __future__ import annotations
 
+import re
+
 from apiflask import Schema, fields
+from apiflask.validators import Length, Range
 from marshmallow import ValidationError
+
+MAX_ID = 2**63 - 1          # SQLite's INTEGER: larger ids name nothing
+MAX_RADIUS_M = 100_000.0
+# decimal degrees as the query parameters take them: a latitude in [-90, 90], a longitude in [-180, 180]
+LAT = r"[+-]?(?:90(?:\.0*)?|[1-8]?[0-9](?:\.[0-9]*)?)"
+LON = r"[+-]?(?:180(?:\.0*)?|(?:1[0-7][0-9]|[1-9]?[0-9])(?:\.[0-9]*)?)"
+
+# ---- rules the marshmallow fields cannot state: {component name: JSON Schema keywords} ------------------
+
+SCHEMA_RULES: dict[str, dict] = {}
+
+
+def schema_rule(**keywords):
+    """Class decorator: add JSON Schema keywords (``anyOf`` for either/or rules) to the schema's component."""
+    def decorate(cls):
+        SCHEMA_RULES[cls.__name__] = keywords
+        return cls
+    return decorate
+
+
+def add_schema_rules(spec: dict) -> dict:
+    """OpenAPI spec processor: merge ``SCHEMA_RULES`` into the components they name."""
+    components = spec.get("components", {}).get("schemas", {})
+    for name, keywords in SCHEMA_RULES.items():
+        if name in components:
+            components[name].update(keywords)
+    return spec
+
+
+class WholeNumber(fields.Integer):
+    """An integer as JSON Schema's ``integer`` means it: 3 and 3.0 are accepted, 3.5, "3" and true are not."""
+
+    def _validated(self, value):
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or (
+                isinstance(value, float) and not value.is_integer()):
+            raise self.make_error("invalid")
+        return int(value)
+
+
+class JsonFloat(fields.Float):
+    """A number as JSON has it: not a string of digits (marshmallow's Float also takes "1.5")."""
+
+    def _deserialize(self, value, attr, data, **kwargs):
+        if isinstance(value, (str, bytes)):
+            raise self.make_error("invalid", input=value)
+        return super()._deserialize(value, attr, data, **kwargs)
+
+
+class JsonBoolean(fields.Boolean):
+    """A boolean as JSON has it: true or false only (marshmallow's Boolean also takes 0, 1, "yes", ...)."""
+
+    def _deserialize(self, value, attr, data, **kwargs):
+        if value is True or value is False:
+            return value
+        raise self.make_error("invalid", input=value)
+
+
+def CrsField(description: str, example: str = "EPSG:32632", **kwargs) -> fields.String:
+    """A CRS as PROJ reads it (``EPSG:32632``, a PROJ string, WKT); one PROJ does not know is refused (422)."""
+    return fields.String(validate=Length(min=1, max=2000), metadata={"description": description,
+                                                                     "example": example}, **kwargs)
 
 
 def _matrix(description: str, example=None) -> fields.List:
@@ -20,51 +86,49 @@ def _matrix(description: str, example=None) -> fields.List:
 
 
 class CommaFloats(fields.String):
-    """``n`` comma-separated numbers in one query parameter, loaded as a tuple of floats."""
+    """Comma-separated decimal degrees in one query parameter (``parts``: LAT or LON each), loaded as a
+    tuple of floats. The pattern is the validator and is in the OpenAPI document."""
 
-    def __init__(self, n: int, shape: str, **kwargs):
-        self.n = n
+    def __init__(self, parts: tuple[str, ...], shape: str, metadata: dict, **kwargs):
         self.shape = shape
-        super().__init__(**kwargs)
+        self.pattern = "^" + ",".join({"LAT": LAT, "LON": LON}[p] for p in parts) + "$"
+        self.n = len(parts)
+        super().__init__(metadata={**metadata, "pattern": self.pattern}, **kwargs)
 
     def _deserialize(self, value, attr, data, **kwargs):
         text = super()._deserialize(value, attr, data, **kwargs)
-        parts = text.split(",")
-        try:
-            numbers = tuple(float(p) for p in parts)
-        except ValueError:
-            numbers = ()
-        if len(parts) != self.n or len(numbers) != self.n:
-            raise ValidationError(f"must be {self.n} comma-separated numbers: {self.shape}")
-        return numbers
+        if not re.fullmatch(self.pattern, text):
+            raise ValidationError(f"must be {self.n} comma-separated decimal degrees {self.shape} "
+                                  "(latitudes in [-90, 90], longitudes in [-180, 180])")
+        return tuple(float(p) for p in text.split(","))
 
 
 # ---- requests -------------------------------------------------------------------------
 
 
 class PairsQuery(Schema):
-    near = CommaFloats(2, "LAT,LON", metadata={
+    near = CommaFloats(("LAT", "LON"), "LAT,LON", metadata={
         "description": "Centre of a circular search, `LAT,LON` in decimal degrees (WGS 84; latitude first). "
                        "Needs `radius_m`. Distances are geodesic on the WGS 84 ellipsoid.",
         "example": "49.0113716,8.3642036"})
-    radius_m = fields.Float(metadata={
-        "description": "Search radius around `near`, metres, in (0, 100000]. Needs `near`.", "example": 25.0})
-    bbox = CommaFloats(4, "MIN_LON,MIN_LAT,MAX_LON,MAX_LAT", metadata={
+    radius_m = fields.Float(allow_nan=False, validate=Range(0, MAX_RADIUS_M, min_inclusive=False), metadata={
+        "description": "Search radius around `near`, metres, in (0, 100000]. Needs `near`.", "example": 25.0,
+        "exclusiveMinimum": 0})
+    bbox = CommaFloats(("LON", "LAT", "LON", "LAT"), "MIN_LON,MIN_LAT,MAX_LON,MAX_LAT", metadata={
         "description": "Box `MIN_LON,MIN_LAT,MAX_LON,MAX_LAT` in decimal degrees, GeoJSON (RFC 7946) order: "
                        "longitude first. min <= max; a box across the antimeridian is not supported.",
         "example": "8.36,49.01,8.37,49.02"})
     drive = fields.String(metadata={"description": "A drive's name or numeric id.",
                                     "example": "2010_03_09_drive_0023"})
-    limit = fields.Integer(load_default=100, metadata={
-        "description": "Page size, 1 to 1000.", "minimum": 1, "maximum": 1000, "example": 100})
-    offset = fields.Integer(load_default=0, metadata={
-        "description": "Items to skip, >= 0. Follow `next` rather than computing it.", "minimum": 0, "example": 0})
+    limit = fields.Integer(load_default=100, validate=Range(1, 1000, error="must be between 1 and 1000"),
+                           metadata={"description": "Page size, 1 to 1000.", "example": 100})
+    offset = fields.Integer(load_default=0, validate=Range(0, MAX_ID, error="must not be negative"), metadata={
+        "description": "Items to skip, >= 0. Follow `next` rather than computing it.", "example": 0})
 
 
 class CrsQuery(Schema):
-    crs = fields.String(metadata={
-        "description": "Also give each camera position in this CRS (`position.crs_xyz`, in the CRS's own axis "
-                       "units, x/easting first), e.g. a UTM zone.", "example": "EPSG:32632"})
+    crs = CrsField("Also give each camera position in this CRS (`position.crs_xyz`, in the CRS's own axis "
+                   "units, x/easting first), e.g. a UTM zone.")
 
 
 # ---- responses ------------------------------------------------------------------------

@@ -11,12 +11,22 @@ one origin for images, and nothing else.
 Caching: the page and its own files are ``no-cache`` with an ETag (revalidated,
 answered 304 when unchanged); the vendored files sit under a versioned path and
 are immutable for a year.
+
+Swagger UI (``/api/v1/docs``, APIFlask's page) loads the vendored
+swagger-ui-dist (``SWAGGER_UI_VERSION``) from here too, not from a CDN: the
+blueprint points APIFlask's ``SWAGGER_UI_*`` settings at ``/web/vendor/`` when
+it is registered (unless the app config names other URLs), turns off the
+online validator badge, and serves the page with a Content-Security-Policy that
+allows its own origin only, plus the page's one inline script by its hash.
 """
 
 from __future__ import annotations
 
+import base64
+import hashlib
 import html
 import os
+import re
 from pathlib import Path
 from urllib.parse import urlsplit
 
@@ -40,6 +50,41 @@ MEDIA_TYPES = {
 BASEMAP_PLACEHOLDER = 'data-basemap=""'
 
 bp = APIBlueprint("web", __name__, enable_openapi=False)
+SWAGGER_UI_VERSION = "5.36.0"
+SWAGGER_UI = f"/web/vendor/swagger-ui-{SWAGGER_UI_VERSION}"
+SWAGGER_UI_SETTINGS = {
+    "SWAGGER_UI_BUNDLE_JS": f"{SWAGGER_UI}/swagger-ui-bundle.js",
+    "SWAGGER_UI_STANDALONE_PRESET_JS": f"{SWAGGER_UI}/swagger-ui-standalone-preset.js",
+    "SWAGGER_UI_CSS": f"{SWAGGER_UI}/swagger-ui.css",
+    "DOCS_FAVICON": "/favicon.ico",
+}
+INLINE_SCRIPT = re.compile(rb"<script>(.*?)</script>", re.S)
+
+
+@bp.record_once
+def _local_swagger_ui(state) -> None:
+    """Point APIFlask's Swagger UI at the vendored files (settings still at APIFlask's CDN defaults only)."""
+    config = state.app.config
+    for key, url in SWAGGER_UI_SETTINGS.items():
+        if str(config.get(key, "")).startswith(("http://", "https://")) or not config.get(key):
+            config[key] = url
+    config["SWAGGER_UI_CONFIG"] = {"validatorUrl": None, **(config.get("SWAGGER_UI_CONFIG") or {})}
+
+
+@bp.after_app_request
+def _secure_docs(response: Response) -> Response:
+    """The Swagger UI page: this origin only; its inline start-up script allowed by its SHA-256."""
+    if request.endpoint != "openapi.docs" or response.status_code != 200:
+        return response
+    hashes = " ".join("'sha256-" + base64.b64encode(hashlib.sha256(m).digest()).decode() + "'"
+                      for m in INLINE_SCRIPT.findall(response.get_data()))
+    response.headers["X-Content-Type-Options"] = "nosniff"
+    response.headers["Referrer-Policy"] = "no-referrer"
+    response.headers["Content-Security-Policy"] = (
+        f"default-src 'self'; script-src 'self' {hashes}; style-src 'self' 'unsafe-inline'; "
+        "img-src 'self' data:; connect-src 'self'; font-src 'self'; object-src 'none'; base-uri 'none'; "
+        "frame-ancestors 'self'; form-action 'self'")
+    return response
 
 
 def basemap() -> tuple[str, str]:

@@ -7,12 +7,17 @@ A check-point file is JSON: ``{"crs": "EPSG:4979", "points": [{"id": "P1",
 ``enu`` means the project's own frame). Each point is measured as the
 measurement service would, and its error (measured - true) is reported in
 ENU with the object distance and the error over its predicted sigma.
+
+The table is strict JSON: a figure that is not finite (a NEES over a singular
+covariance) is null, never NaN or Infinity; a true coordinate outside its
+CRS's domain (pyproj answers inf) is refused.
 """
 
 from __future__ import annotations
 
 import csv
 import json
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -59,10 +64,23 @@ def checkpoints_from(obj, store: Store) -> list[CheckPoint]:
         points.append((str(p.get("id", k)), xyz, p))
     frame = project_frame(store, _project_id(store, points[0][2]))
     out = []
-    for pid, xyz, p in points:
+    for k, (pid, xyz, p) in enumerate(points):
         truth = xyz if crs == "enu" else frame.enu_from_geodetic(*geodetic_from_crs(crs, xyz[None])[0])[0]
-        out.append(CheckPoint(pid, truth, p))
+        if not np.all(np.isfinite(truth)):
+            raise InputError(f"{xyz.tolist()} lies outside the domain of {crs}", f"points[{k}].xyz")
+        out.append(CheckPoint(pid, np.asarray(truth, float), p))
     return out
+
+
+def finite(value):
+    """``value`` (a float, or lists and dicts of them) with NaN and infinities as None: strict JSON."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: finite(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [finite(v) for v in value]
+    return value
 
 
 def _project_id(store: Store, spec: dict) -> int:
@@ -119,7 +137,7 @@ def accuracy_table(store: Store, checkpoints: list[CheckPoint]) -> dict:
         "rms_normalised": dict(zip(axes, np.sqrt((Z**2).mean(axis=0)).tolist())),
         "mean_nees": float(np.mean([r["nees"] for r in rows])),
     }
-    return {"points": rows, "summary": summary}
+    return finite({"points": rows, "summary": summary})
 
 
 def write_outputs(table: dict, out_dir: str | Path) -> dict[str, str]:

@@ -58,6 +58,8 @@ A given camera whose focal length the inliers contradict (by more than 3 % and 5
 
 from __future__ import annotations
 
+import io
+import warnings
 from dataclasses import dataclass
 
 import cv2
@@ -72,15 +74,16 @@ from mri3d.adjustment.resection import (
 )
 from mri3d.catalog import project_frame
 from mri3d.db.store import Store
-from mri3d.errors import GeometryError, InputError, UnsupportedMediaError
+from mri3d.errors import GeometryError, InputError, PayloadTooLargeError, UnsupportedMediaError
 from mri3d.frames.geodesy import near_box
 from mri3d.measure.rays import load_camera
-from mri3d.quality.resection import pose_report
+from mri3d.quality.resection import check_dist, pose_report
 from mri3d.relocalize.retrieval import index_for, vlad
 from mri3d.sources.exif import camera_from_exif, read_exif
 from mri3d.vision.features import RATIO, extract, match
 from mri3d.vision.rectification import undistorted_pixels
 
+MAX_PIXELS = 60_000_000     # a photo larger than this (width x height, read from its header) is refused undecoded
 QUERY_MAX_SIDE_PX = 1024     # the photo's features are extracted at most this large (SIFT is half the query time)
 QUERY_MAX_FEATURES = 4000    # and at most this many
 MATCH_TOP = 6                # most retrieved stored poses (a pair counts once) whose landmarks are matched
@@ -113,11 +116,36 @@ class Candidate:
     centre: np.ndarray | None = None  # its PnP camera centre, ENU metres
 
 
+def image_size(image_bytes: bytes, max_pixels: int = MAX_PIXELS) -> tuple[int, int]:
+    """(width, height) in pixels from the file's header, without decoding it (Pillow opens lazily).
+
+    A decompression bomb (a 1 MB PNG declaring 50000 x 50000 pixels would take gigabytes and minutes to
+    decode) is refused here: PayloadTooLargeError over ``max_pixels``; UnsupportedMediaError when the
+    header is not one of an image format Pillow knows."""
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            with Image.open(io.BytesIO(image_bytes)) as im:   # reads the header only
+                w, h = im.size
+    except Image.DecompressionBombError as exc:   # Pillow's own cap (2 x its MAX_IMAGE_PIXELS)
+        raise PayloadTooLargeError(f"declares more pixels than {max_pixels}: {exc}", "photo") from exc
+    except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as exc:
+        raise UnsupportedMediaError("is not an image file mri3d reads (JPEG, PNG, TIFF, ...)", "photo") from exc
+    if w * h > max_pixels:
+        raise PayloadTooLargeError(f"is {w} x {h} = {w * h} pixels, more than the {max_pixels} allowed", "photo")
+    return w, h
+
+
 def _decode(image_bytes) -> np.ndarray:
     try:
-        buf = np.frombuffer(bytes(image_bytes), np.uint8)
+        data = bytes(image_bytes)
+        buf = np.frombuffer(data, np.uint8)
     except TypeError as exc:
         raise InputError("must be the bytes of an image file", "photo") from exc
+    if buf.size:
+        image_size(data)   # before any decoding
     img = cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE) if buf.size else None
     if img is None:
         raise UnsupportedMediaError("is not an image OpenCV can decode (JPEG, PNG, TIFF, ...)", "photo")
@@ -143,9 +171,9 @@ def _query_camera(camera, exif, size) -> tuple[np.ndarray, np.ndarray, str]:
         return np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1.0]]), np.zeros(5), "guess"
     try:
         K = np.asarray(camera["K"], float).reshape(3, 3)
-        dist = np.asarray(camera.get("dist", [0, 0, 0, 0, 0]), float).ravel()
     except (KeyError, TypeError, ValueError, AttributeError) as exc:
         raise InputError("needs K (3x3) and optionally dist", "camera") from exc
+    dist = check_dist(camera.get("dist", [0, 0, 0, 0, 0]))
     if not (np.all(np.isfinite(K)) and np.all(np.isfinite(dist)) and K[0, 0] > 0 and K[1, 1] > 0):
         raise InputError("K and dist must be finite, with positive focal lengths", "camera")
     return K, dist, "given"

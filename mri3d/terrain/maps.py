@@ -27,9 +27,9 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from mri3d.catalog import project_frame
+from mri3d.catalog import MAX_ID, project_frame
 from mri3d.db.store import Store
-from mri3d.errors import InputError, NotFoundError
+from mri3d.errors import InputError, NotFoundError, StorageError
 from mri3d.measure.rays import load_camera, pair_rectification
 from mri3d.vision.rectification import PairRectification
 
@@ -200,12 +200,12 @@ def build_terrain(store: Store, drive: str, out_path: str | Path, options: Terra
             with contextlib.suppress(Exception):
                 writer.close()
             partial.unlink(missing_ok=True)
-    files = {"cloud": str(out_path)}
+    files = {"cloud": str(out_path.resolve())}   # absolute: a server started elsewhere must find them
     if grid is not None and grid_path:
-        files["grid"] = str(write_geotiff(grid_path, grid, frame, options.crs))
+        files["grid"] = str(Path(write_geotiff(grid_path, grid, frame, options.crs)).resolve())
     if picture_path and preview_p:
-        files["picture"] = str(plot_views(np.vstack(preview_p), np.vstack(preview_c), picture_path,
-                                          f"{row['name']}: {written} points"))
+        files["picture"] = str(Path(plot_views(np.vstack(preview_p), np.vstack(preview_c), picture_path,
+                                               f"{row['name']}: {written} points")).resolve())
     return {"drive": row["name"], "pairs_used": len(used), "pairs_skipped": skipped, "points_written": written,
             "points_dropped_by_box": int(sum(c["dropped_by_box"] for c in per_pair)), "per_pair": per_pair,
             "options": {**asdict(options), "voxel_m": voxel_m, "grid_cell_m": grid_cell_m},
@@ -215,7 +215,8 @@ def build_terrain(store: Store, drive: str, out_path: str | Path, options: Terra
 def record_map(store: Store, report: dict) -> int:
     """Keep a built map on record (path, format, CRS, counts, report); returns its id."""
     row = store.find_drive(report["drive"])
-    path = Path(report["files"]["cloud"]).resolve()
+    report = {**report, "files": {k: str(Path(v).resolve()) for k, v in report["files"].items()}}
+    path = Path(report["files"]["cloud"])
     with store.write() as tx:
         return tx.insert_terrain_map(row["id"], str(path), path.suffix.lstrip(".").lower(),
                                      report["options"].get("crs"), report["points_written"],
@@ -223,7 +224,10 @@ def record_map(store: Store, report: dict) -> int:
 
 
 def maps_json(store: Store, map_id: int | None = None) -> list[dict]:
-    """Recorded terrain maps with their status, files (and whether they still exist) and counts."""
+    """Recorded terrain maps with their status, files (absolute paths on this machine, and whether they still
+    exist) and counts. The HTTP API shows the files without their paths (``public_map_json``)."""
+    if map_id is not None and not 0 < map_id <= MAX_ID:
+        raise NotFoundError(f"no terrain map with id {map_id}", "map_id")
     out = []
     for m in store.terrain_maps(map_id):
         files = (m["report"] or {}).get("files", {})
@@ -235,3 +239,25 @@ def maps_json(store: Store, map_id: int | None = None) -> list[dict]:
     if map_id is not None and not out:
         raise NotFoundError(f"no terrain map with id {map_id}", "map_id")
     return out
+
+
+def map_file(store: Store, map_id: int, kind: str) -> Path:
+    """The path of one file of a recorded map; NotFoundError for an unknown map or kind, StorageError when the
+    file has gone (or was recorded with a path relative to a directory this process does not know)."""
+    files = maps_json(store, map_id)[0]["files"]
+    if kind not in files:
+        raise NotFoundError(f"map {map_id} has no {kind!r} file (it has {sorted(files)})", "kind")
+    path = Path(files[kind]["path"])
+    if not (path.is_absolute() and path.is_file()):
+        raise StorageError(f"the {kind} file of map {map_id} ({path}) is gone from disk")
+    return path
+
+
+def public_map_json(m: dict) -> dict:
+    """A map as ``maps_json`` gives it, its files named by kind, file name and size instead of server paths."""
+    files = {}
+    for kind, f in m["files"].items():
+        path = Path(f["path"])
+        exists = path.is_absolute() and path.is_file()
+        files[kind] = {"name": path.name, "exists": exists, "size_bytes": path.stat().st_size if exists else None}
+    return {**m, "files": files}

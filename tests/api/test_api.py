@@ -418,5 +418,5 @@ def test_position_in_a_projected_crs(client):
 
     e, n = Transformer.from_crs("EPSG:4326", "EPSG:32632", always_xy=True).transform(pos["lon_deg"], pos["lat_deg"])
     assert pos["crs"] == "EPSG:32632" and pos["crs_xyz"][:2] == pytest.approx([e, n], abs=1e-6)
-    response = client.get("/api/v1/pairs/1?crs=EPSG:0")
-    assert response.status_code == 400 and response.get_json()["field"] == "crs"
+    response = client.get("/api/v1/pairs/1?crs=EPSG:0")  # well formed, but PROJ knows no such CRS: refused
+    assert response.status_code == 422 and response.get_json()["field"] == "crs"

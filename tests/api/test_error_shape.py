@@ -129,10 +129,6 @@ def test_wrong_method_is_405_with_allow(client, method, url):
     ({"near": "49.0", "radius_m": "10"}, "near"),
     ({"near": "1,2,3", "radius_m": "10"}, "near"),
     ({"near": "", "radius_m": "10"}, "near"),
-    ({"near": NEAR_1}, "radius_m"),
-    ({"radius_m": "10"}, "near"),
-    ({"bbox": "9,49,8,50"}, "bbox"),
-    ({"bbox": "8,50,9,49"}, "bbox"),
     ({"bbox": "8,49,9"}, "bbox"),
     ({"bbox": "8,49,9,x"}, "bbox"),
     ({"bbox": "8,-91,9,49"}, "bbox"),
@@ -141,6 +137,18 @@ def test_wrong_method_is_405_with_allow(client, method, url):
 def test_bad_query_values_are_400_naming_the_field(client, query, field):
     body = assert_problem(client.get("/api/v1/pairs?" + urlencode(query)), 400, field)
     assert body["type"] == "urn:mri3d:problem:invalid-input" and field in body["detail"]
+
+
+@pytest.mark.parametrize("query,field", [
+    ({"near": NEAR_1}, "radius_m"),
+    ({"radius_m": "10"}, "near"),
+    ({"bbox": "9,49,8,50"}, "bbox"),
+    ({"bbox": "8,50,9,49"}, "bbox"),
+])
+def test_rules_across_fields_are_422_naming_the_field(client, query, field):
+    """Each value is valid by the OpenAPI document, their combination is not: refused (422), not malformed."""
+    body = assert_problem(client.get("/api/v1/pairs?" + urlencode(query)), 422, field)
+    assert body["type"] == "urn:mri3d:problem:input-refused" and field in body["detail"]
 
 
 def test_every_bad_field_is_listed(client):
@@ -231,7 +239,7 @@ VALUES = st.one_of(
 @given(query=st.dictionaries(st.one_of(st.sampled_from(PARAMS), st.text(max_size=8)), VALUES, max_size=5))
 def test_random_queries_never_give_a_server_error(client, query):
     response = client.get("/api/v1/pairs?" + urlencode(query))
-    assert response.status_code in (200, 400, 404), response.get_data(as_text=True)
+    assert response.status_code in (200, 400, 404, 422), response.get_data(as_text=True)
     if response.status_code != 200:
         assert_problem(response, response.status_code)
 
@@ -240,7 +248,7 @@ def test_random_queries_never_give_a_server_error(client, query):
 @given(raw=st.text(max_size=60))
 def test_random_raw_query_strings_never_give_a_server_error(client, raw):
     response = client.get("/api/v1/pairs?" + quote(raw, safe="=&,;%+"))
-    assert response.status_code in (200, 400, 404), response.get_data(as_text=True)
+    assert response.status_code in (200, 400, 404, 422), response.get_data(as_text=True)
     if response.status_code != 200:
         assert_problem(response, response.status_code)
 

@@ -89,7 +89,7 @@ def test_distance_and_polygon(client):
 
 
 @pytest.mark.parametrize("body, status, field", [
-    ({"pair_id": 2, "left_px": [5000, 10]}, 400, "left_px"),
+    ({"pair_id": 2, "left_px": [5000, 10]}, 422, "left_px"),  # valid by the schema, outside this pair's image
     ({"pair_id": 2, "left_px": [1, 2, 3]}, 400, "left_px"),
     ({"pair_id": 2}, 400, "left_px"),
     ({"pair_id": 99, "left_px": SNOW}, 404, "pair_id"),
