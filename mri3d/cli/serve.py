@@ -33,11 +33,12 @@ WILDCARD_HOSTS = ("0.0.0.0", "::", "")
 @main.command("serve")
 @db_option
 @click.option("--host", default="127.0.0.1", show_default=True, help="Interface to bind; loopback unless told.")
-@click.option("--port", type=click.IntRange(1, 65535), default=8000, show_default=True)
+@click.option("--port", type=int, default=8000, show_default=True, help="TCP port, 1-65535.")
 @click.option("--workers", type=click.IntRange(1, 64), default=1, show_default=True,
               help="Worker processes (gunicorn); about one per CPU core.")
 @click.option("--threads", type=click.IntRange(1, 256), default=4, show_default=True,
-              help="Requests each worker answers at a time (threads of one process: they share its caches).")
+              help="Cheap requests each worker answers at a time (threads of one process: they share its caches); "
+                   "each worker has --heavy-processes + --heavy-queue threads more for the heavy requests.")
 @click.option("--timeout", type=click.IntRange(1, 86400), default=120, show_default=True,
               help="Seconds: a worker that stops responding this long is restarted, and the time budget of a "
                    "heavy request (audits, relocalisation) unless --heavy-timeout.")
@@ -64,6 +65,8 @@ def serve(db_path, host, port, workers, threads, timeout, heavy_processes, heavy
     """Serve the HTTP API with gunicorn (--workers processes x --threads threads)."""
     location = db_path if "://" in str(db_path) else os.path.abspath(db_path)
     images_dir = _images_dir()
+    if not 1 <= port <= 65535:  # checked here, not by click, so that it is one line like every other refusal
+        raise InputError(f"{port} is not a TCP port (1-65535)", "port")
     check_port_free(host, port)
     with open_store(db_path) as store:  # create and migrate before the workers fork
         from mri3d.relocalize.retrieval import index_for
@@ -84,7 +87,8 @@ def serve(db_path, host, port, workers, threads, timeout, heavy_processes, heavy
     click.echo(f"mri3d: serving {db_path} on {url}/api/v1/ with {workers} worker(s) x {threads} thread(s) "
                f"(OpenAPI: /api/v1/openapi.json; the measuring page: {url}/)")
     options = {
-        "bind": f"{_url_host(host)}:{port}", "workers": workers, "threads": threads, "worker_class": "gthread",
+        "bind": f"{_url_host(host)}:{port}", "workers": workers, "worker_class": "gthread",
+        "threads": threads + heavy_threads(heavy_processes, heavy_queue),
         "timeout": timeout, "graceful_timeout": min(timeout, 30), "keepalive": 5,
         "accesslog": "-" if access_log else None, "access_log_format": ACCESS_LOG_FORMAT, "errorlog": "-",
         "loglevel": "info", "secure_scheme_headers": {},  # X-Forwarded-*: api/proxy.py, from trusted peers only
@@ -93,6 +97,13 @@ def serve(db_path, host, port, workers, threads, timeout, heavy_processes, heavy
     import mri3d.api.app  # noqa: F401  imported once here: the forked workers only build their app (~50 ms)
 
     Mri3dServer(config, options).run()
+
+
+def heavy_threads(heavy_processes: int, heavy_queue: int) -> int:
+    """Threads a worker gets on top of --threads for its heavy requests: each running or waiting heavy request
+    holds a thread (blocked on its process or its place in the queue), so without these a worker whose heavy
+    slots are all taken would have no thread left for the cheap requests."""
+    return heavy_processes + heavy_queue if heavy_processes > 0 else 0
 
 
 def _images_dir() -> str | None:

@@ -139,7 +139,8 @@ def test_a_port_in_use_and_a_port_out_of_range_are_one_line_errors(server):
     assert busy.returncode == 2 and busy.stdout == ""
     assert busy.stderr.strip().count("\n") == 0 and "already in use" in busy.stderr and str(server["port"]) in busy.stderr
     out_of_range = subprocess.run([MRI3D, "serve", "--port", "99999"], capture_output=True, text=True, timeout=120)
-    assert out_of_range.returncode == 2 and "99999 is not in the range 1<=x<=65535" in out_of_range.stderr
+    assert out_of_range.returncode == 2 and out_of_range.stderr.strip() == \
+        "mri3d: error: port: 99999 is not a TCP port (1-65535)"
     bad_url = subprocess.run([MRI3D, "serve", "--db", str(server["db"]), "--port", str(free_port()),
                               "--public-url", "ftp://x/y"], capture_output=True, text=True, timeout=120)
     assert bad_url.returncode == 2 and "public_url" in bad_url.stderr and bad_url.stderr.strip().count("\n") == 0
@@ -170,3 +171,28 @@ def test_forwarded_headers_count_only_from_the_trusted_proxy(karlsruhe_db):
     assert next_link(app, forwarded, "10.0.0.2").startswith("/api/v1/pairs?")          # anyone else: ignored
     untrusting = create_app({"DB_PATH": str(karlsruhe_db), "TESTING": True, "PUBLIC_URL": ""})
     assert next_link(untrusting, forwarded, "10.0.0.1").startswith("/api/v1/pairs?")   # 0 hops: no one
+
+
+def test_serving_every_interface_without_a_token_warns_loudly(karlsruhe_db, tmp_path):
+    db = copy_db(karlsruhe_db, tmp_path / "open.sqlite")
+    port = free_port()
+    log = tmp_path / "serve.log"
+    with open(log, "wb") as out:
+        proc = subprocess.Popen([MRI3D, "serve", "--db", str(db), "--host", "0.0.0.0", "--port", str(port),
+                                 "--heavy-processes", "0", "--no-access-log"], stdout=out, stderr=subprocess.STDOUT,
+                                start_new_session=True)
+    try:
+        def up():
+            if proc.poll() is not None:
+                pytest.fail(f"mri3d serve exited: {log.read_text()[-3000:]}")
+            try:
+                return get(port, "/api/v1/health")[0] == 200
+            except OSError:
+                return False
+
+        wait_for(up, "the server on 0.0.0.0 to answer /health")
+        warning = [line for line in log.read_text().splitlines() if "WARNING" in line]
+        assert len(warning) == 1 and "0.0.0.0" in warning[0] and "mri3d token create" in warning[0]
+    finally:
+        os.killpg(proc.pid, signal.SIGTERM)
+        proc.wait(60)
