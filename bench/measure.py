@@ -17,10 +17,11 @@ skipped when the binaries are missing), measured in ONE run per backend: ``/heal
 a fixed seeded set of pixels on the stored pairs (after a warm-up: the workers' caches filled), then
 requests/s with 8 clients for both (wrk with a Lua script when installed, else Python keep-alive threads;
 the JSON says which). Targets (issue 14): measure p50 / health p50 <= 2, measure requests/s with 8 clients
-on 2 workers >= 500. Sections not run keep their previous results in the output file. Run from the
+on 2 workers >= 500. The http section writes its own file (``--http-out``, measure_http.json). Run from the
 repository root:
 
     python bench/measure.py [--sections karlsruhe,middlebury,http] [--points 40] [--out bench/results/measure.json]
+                            [--http-out bench/results/measure_http.json] [--backends sqlite,postgresql]
 """
 
 from __future__ import annotations
@@ -188,9 +189,12 @@ def main() -> int:
     parser.add_argument("--points", type=int, default=40, help="Karlsruhe points per pair")
     parser.add_argument("--checkpoints", type=int, default=200, help="Middlebury check points per seed")
     parser.add_argument("--seeds", default="1,2,3,4", help="Middlebury check-point seeds")
-    parser.add_argument("--out", default=str(ROOT / "bench" / "results" / "measure.json"))
+    parser.add_argument("--out", default=str(ROOT / "bench" / "results" / "measure.json"),
+                        help="the karlsruhe and middlebury sections' file")
+    parser.add_argument("--http-out", default=str(ROOT / "bench" / "results" / "measure_http.json"),
+                        help="the http section's file")
     parser.add_argument("--sections", default="karlsruhe,middlebury,http",
-                        help="comma-separated: karlsruhe, middlebury, http (the others keep their previous results)")
+                        help="comma-separated: karlsruhe, middlebury, http")
     parser.add_argument("--backends", default="sqlite,postgresql", help="HTTP section: sqlite, postgresql")
     parser.add_argument("--workers", type=int, default=2, help="HTTP section: mri3d serve --workers")
     parser.add_argument("--single", type=int, default=400, help="HTTP section: sequential requests per endpoint")
@@ -198,22 +202,34 @@ def main() -> int:
     args = parser.parse_args()
     sections = set(args.sections.split(","))
     work = Path(tempfile.mkdtemp(prefix="mri3d-bench-measure-"))
-    out = Path(args.out)
-    result = json.loads(out.read_text()) if out.exists() else {}
-    result.update(provenance())
-    result["machine"] = {**result["machine"], "cpu_count": os.cpu_count(), "python": platform.python_version()}
-    result["stereo_match_sha256"] = hashlib.sha256((ROOT / "mri3d" / "vision" / "stereo_match.py").read_bytes()
-                                                   ).hexdigest()
-    if "karlsruhe" in sections:
-        result["karlsruhe"] = karlsruhe(work, args.points)
-    if "middlebury" in sections:
-        result["middlebury_checkpoints"] = middlebury(work, args.checkpoints, [int(s) for s in args.seeds.split(",")])
+
+    def header() -> dict:
+        result = provenance()
+        result["machine"] = {**result["machine"], "cpu_count": os.cpu_count(), "python": platform.python_version()}
+        result["stereo_match_sha256"] = hashlib.sha256(
+            (ROOT / "mri3d" / "vision" / "stereo_match.py").read_bytes()).hexdigest()
+        return result
+
+    outputs = []
+    if sections & {"karlsruhe", "middlebury"}:  # each file is written whole by the run that makes it
+        result = header()
+        if "karlsruhe" in sections:
+            result["karlsruhe"] = karlsruhe(work, args.points)
+        if "middlebury" in sections:
+            result["middlebury_checkpoints"] = middlebury(work, args.checkpoints,
+                                                          [int(s) for s in args.seeds.split(",")])
+        outputs.append((Path(args.out), result))
     if "http" in sections:
+        result = header()
         result["http"] = {name: http_section(work, name, args.workers, args.single, args.duration)
                           for name in args.backends.split(",")}
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(result, indent=1))
-    print(json.dumps(result, indent=1))
+        outputs.append((Path(args.http_out), result))
+    for path, result in outputs:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+        tmp.write_text(json.dumps(result, indent=1))
+        os.replace(tmp, path)
+        print(json.dumps(result, indent=1))
     return 0
 
 
