@@ -41,6 +41,24 @@ def karlsruhe_db(tmp_path_factory):
     return path
 
 
+@pytest.fixture(scope="session")
+def karlsruhe_one_pair_db(tmp_path_factory):
+    """A database holding the first bundled Karlsruhe pair only (path): small, for the API's input checks."""
+    import json
+
+    from mri3d.db.store import Store
+    from mri3d.ingest.drive import ingest
+    from mri3d.ingest.manifest import load_manifest
+
+    root = tmp_path_factory.mktemp("karlsruhe_one_pair")
+    manifest = absolute(json.loads(KARLSRUHE_MANIFEST.read_text()))
+    manifest["pairs"] = manifest["pairs"][:1]
+    (root / "manifest.json").write_text(json.dumps(manifest))
+    with Store(root / "one.sqlite") as store:
+        assert ingest(store, load_manifest(root / "manifest.json")).stored == 1
+    return root / "one.sqlite"
+
+
 def copy_db(src: Path, dst: Path) -> Path:
     """A private copy of a database (SQLite's online backup: consistent even while a server has it open) and of
     its image folder; session fixtures are shared, so tests that write work on such a copy."""

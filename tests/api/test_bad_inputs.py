@@ -23,7 +23,7 @@ from PIL import Image
 from mri3d.api.app import create_app
 from mri3d.api.measure_schemas import MAX_CHECKPOINTS, MAX_CONTROL_POINTS, MAX_OBSERVATIONS, MAX_VERTICES
 from mri3d.errors import InputError, PayloadTooLargeError
-from tests.conftest import KARLSRUHE_MANIFEST, absolute
+from tests.conftest import copy_db
 
 PROBLEM = "application/problem+json"
 SNOW = [420.0, 270.0]  # a point pair 1 answers (the snow bank left of the lane)
@@ -45,18 +45,9 @@ def strict_json(text: str):
 
 
 @pytest.fixture(scope="module")
-def one_pair_db(tmp_path_factory) -> Path:
-    from mri3d.db.store import Store
-    from mri3d.ingest.drive import ingest
-    from mri3d.ingest.manifest import load_manifest
-
-    root = tmp_path_factory.mktemp("bad_inputs")
-    manifest = absolute(json.loads(KARLSRUHE_MANIFEST.read_text()))
-    manifest["pairs"] = manifest["pairs"][:1]
-    (root / "manifest.json").write_text(json.dumps(manifest))
-    with Store(root / "one.sqlite") as store:
-        assert ingest(store, load_manifest(root / "manifest.json")).stored == 1
-    return root / "one.sqlite"
+def one_pair_db(karlsruhe_one_pair_db, tmp_path_factory) -> Path:
+    """This module's own copy of the one-pair database (its tests may write to it)."""
+    return copy_db(karlsruhe_one_pair_db, tmp_path_factory.mktemp("bad_inputs") / "one.sqlite")
 
 
 @pytest.fixture(scope="module")

@@ -22,7 +22,7 @@ from hypothesis import HealthCheck, settings
 from schemathesis.config import SchemathesisConfig
 
 from mri3d.api.app import create_app
-from tests.conftest import KARLSRUHE_MANIFEST, absolute
+from tests.conftest import copy_db
 
 MAX_EXAMPLES = 12
 ACCEPTED_STATUSES = ["2xx", "3xx", "401", "403", "404", "409", "413", "415", "422", "429", "5xx"]
@@ -31,18 +31,9 @@ KINDS: Counter = Counter()      # (phase, positive/negative) -> cases
 
 
 @pytest.fixture(scope="module")
-def one_pair_db(tmp_path_factory) -> Path:
-    from mri3d.db.store import Store
-    from mri3d.ingest.drive import ingest
-    from mri3d.ingest.manifest import load_manifest
-
-    root = tmp_path_factory.mktemp("schemathesis")
-    manifest = absolute(json.loads(KARLSRUHE_MANIFEST.read_text()))
-    manifest["pairs"] = manifest["pairs"][:1]
-    (root / "manifest.json").write_text(json.dumps(manifest))
-    with Store(root / "one.sqlite") as store:
-        assert ingest(store, load_manifest(root / "manifest.json")).stored == 1
-    return root / "one.sqlite"
+def one_pair_db(karlsruhe_one_pair_db, tmp_path_factory) -> Path:
+    """This module's own copy of the one-pair database (its tests may write to it)."""
+    return copy_db(karlsruhe_one_pair_db, tmp_path_factory.mktemp("schemathesis") / "one.sqlite")
 
 
 CONFIG = SchemathesisConfig.from_dict({

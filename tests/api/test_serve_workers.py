@@ -56,15 +56,10 @@ def wait_for(condition, what: str, deadline_s: float = DEADLINE_S):
         time.sleep(0.05)
 
 
-@pytest.fixture(scope="module")
-def server(karlsruhe_db, tmp_path_factory):
-    work = tmp_path_factory.mktemp("serve")
-    db = copy_db(karlsruhe_db, work / "k.sqlite")
-    port = free_port()
-    log = work / "serve.log"
+def start_serve(args: list[str], port: int, log: Path) -> subprocess.Popen:
+    """``mri3d serve ARGS --port PORT`` with its output in ``log``, once /health answers (deadline, not a clock)."""
     with open(log, "wb") as out:
-        proc = subprocess.Popen([MRI3D, "serve", "--db", str(db), "--port", str(port), "--workers", "2",
-                                 "--threads", "2", "--heavy-processes", "0"], stdout=out, stderr=subprocess.STDOUT,
+        proc = subprocess.Popen([MRI3D, "serve", *args, "--port", str(port)], stdout=out, stderr=subprocess.STDOUT,
                                 start_new_session=True)
 
     def up():
@@ -76,7 +71,11 @@ def server(karlsruhe_db, tmp_path_factory):
             return False
 
     wait_for(up, "the server to answer /health")
-    yield {"port": port, "proc": proc, "log": log, "db": db}
+    return proc
+
+
+def stop_serve(proc: subprocess.Popen) -> None:
+    """SIGTERM, then the server must stop within 60 s (else it is killed and the test fails)."""
     proc.send_signal(signal.SIGTERM)
     try:
         proc.wait(60)
@@ -84,6 +83,17 @@ def server(karlsruhe_db, tmp_path_factory):
         os.killpg(proc.pid, signal.SIGKILL)
         proc.wait()
         pytest.fail("mri3d serve did not stop within 60 s of SIGTERM")
+
+
+@pytest.fixture(scope="module")
+def server(karlsruhe_db, tmp_path_factory):
+    work = tmp_path_factory.mktemp("serve")
+    db = copy_db(karlsruhe_db, work / "k.sqlite")
+    port = free_port()
+    log = work / "serve.log"
+    proc = start_serve(["--db", str(db), "--workers", "2", "--threads", "2", "--heavy-processes", "0"], port, log)
+    yield {"port": port, "proc": proc, "log": log, "db": db}
+    stop_serve(proc)
 
 
 def children_of(pid: int) -> set[int]:
@@ -175,24 +185,11 @@ def test_forwarded_headers_count_only_from_the_trusted_proxy(karlsruhe_db):
 
 def test_serving_every_interface_without_a_token_warns_loudly(karlsruhe_db, tmp_path):
     db = copy_db(karlsruhe_db, tmp_path / "open.sqlite")
-    port = free_port()
     log = tmp_path / "serve.log"
-    with open(log, "wb") as out:
-        proc = subprocess.Popen([MRI3D, "serve", "--db", str(db), "--host", "0.0.0.0", "--port", str(port),
-                                 "--heavy-processes", "0", "--no-access-log"], stdout=out, stderr=subprocess.STDOUT,
-                                start_new_session=True)
+    proc = start_serve(["--db", str(db), "--host", "0.0.0.0", "--heavy-processes", "0", "--no-access-log"],
+                       free_port(), log)
     try:
-        def up():
-            if proc.poll() is not None:
-                pytest.fail(f"mri3d serve exited: {log.read_text()[-3000:]}")
-            try:
-                return get(port, "/api/v1/health")[0] == 200
-            except OSError:
-                return False
-
-        wait_for(up, "the server on 0.0.0.0 to answer /health")
         warning = [line for line in log.read_text().splitlines() if "WARNING" in line]
         assert len(warning) == 1 and "0.0.0.0" in warning[0] and "mri3d token create" in warning[0]
     finally:
-        os.killpg(proc.pid, signal.SIGTERM)
-        proc.wait(60)
+        stop_serve(proc)
