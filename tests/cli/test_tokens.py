@@ -97,7 +97,7 @@ def test_pose_history_and_restore(posed, db, tmp_path):
         assert len(store.pose_history(1)) == 1
 
     forced = run("resect", gcp, "--image", "left.png", "--image-id", 1, "--apply", "--force", "--db", db)
-    assert "beyond 1 sigma" in forced.stdout and "applied as pose" in forced.stdout
+    assert "beyond the stated sigmas" in forced.stdout and "applied as pose" in forced.stdout
     with Store(db) as store:
         moved = np.array(store.get_image(1)["T_enu_from_cam"])
     np.testing.assert_allclose(moved[:3, 3] - posed.T_enu_from_cam[:3, 3], [2.0, 0.0, 0.0], atol=1e-6)
