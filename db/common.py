@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import re
 from datetime import datetime, timezone
+from urllib.parse import urlsplit, urlunsplit
 
 
 class DatabaseError(Exception):
@@ -54,3 +55,15 @@ def check_path(path) -> None:
     if is_url(path):
         raise LocationError(f"{scheme(path)}://... is a server URL, not an SQLite file (open it with "
                             "mri3d.storage.open_store)")
+
+
+def redact(url: str) -> str:
+    """The URL without its password (for messages and cache keys)."""
+    parts = urlsplit(url)
+    if parts.password is None:
+        return url
+    host = parts.hostname or ""
+    if parts.port:
+        host += f":{parts.port}"
+    user = parts.username or ""
+    return urlunsplit(parts._replace(netloc=f"{user}@{host}" if user else host))

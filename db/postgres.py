@@ -19,7 +19,6 @@ import os
 import threading
 from pathlib import Path
 from typing import Iterator
-from urllib.parse import urlsplit, urlunsplit
 
 import numpy as np
 import psycopg
@@ -28,7 +27,7 @@ from psycopg_pool import ConnectionPool
 
 from mri3d.db import pg_records as rec
 from mri3d.db import pg_schema
-from mri3d.db.common import DatabaseError, now_iso
+from mri3d.db.common import DatabaseError, now_iso, redact
 from mri3d.db.store import Store, Transaction, _Reads
 
 __all__ = ["SCHEMES", "PostgresStore", "PostgresTransaction", "redact", "release"]
@@ -43,18 +42,6 @@ _CHECKS = {
     "adjustment_run_checks_applied": "adjustment_run.applied must be 0 or 1",
     "token_checks_role": "token.role must be reader, editor or admin",
 }
-
-
-def redact(url: str) -> str:
-    """The URL without its password (for messages and cache keys)."""
-    parts = urlsplit(url)
-    if parts.password is None:
-        return url
-    host = parts.hostname or ""
-    if parts.port:
-        host += f":{parts.port}"
-    user = parts.username or ""
-    return urlunsplit(parts._replace(netloc=f"{user}@{host}" if user else host))
 
 
 def _message(exc: psycopg.Error) -> str:

@@ -22,6 +22,7 @@ import click
 from mri3d.cli import common
 from mri3d.cli.common import db_option, main, open_store, reports_errors
 from mri3d.cli.tokens import exposure_warning
+from mri3d.db.common import redact
 from mri3d.errors import InputError
 
 ACCESS_LOG_FORMAT = '%(h)s %(t)s "%(r)s" %(s)s %(b)s %(M)sms %(p)s'
@@ -84,7 +85,7 @@ def serve(db_path, host, port, workers, threads, timeout, heavy_processes, heavy
         "HEAVY_WARM_INDEX": True,
     }
     url = f"http://{_url_host(host)}:{port}"
-    click.echo(f"mri3d: serving {db_path} on {url}/api/v1/ with {workers} worker(s) x {threads} thread(s) "
+    click.echo(f"mri3d: serving {redact(str(db_path))} on {url}/api/v1/ with {workers} worker(s) x {threads} thread(s) "
                f"(OpenAPI: /api/v1/openapi.json; the measuring page: {url}/)")
     options = {
         "bind": f"{_url_host(host)}:{port}", "workers": workers, "worker_class": "gthread",
