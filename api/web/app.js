@@ -29,11 +29,43 @@
 
   // ---- HTTP ------------------------------------------------------------------------------------------------
 
+  // An API token (servers run with --require-token-for-reads) is kept for this tab only (sessionStorage) and
+  // sent as "Authorization: Bearer ..." with every request; a 401 asks for one.
+  const TOKEN_KEY = "mri3d.token";
+  const token = () => { try { return sessionStorage.getItem(TOKEN_KEY) || ""; } catch (e) { return ""; } };
+  const withToken = (headers = {}) => (token() ? { ...headers, Authorization: `Bearer ${token()}` } : headers);
+
+  function askForToken(problem) {
+    const form = $("[data-role=token-form]");
+    $("[data-role=token-reason]").textContent = token()
+      ? "The API token was refused; another one" : "This server needs an API token";
+    form.dataset.detail = (problem && problem.detail) || "";
+    form.hidden = false;
+  }
+  $("[data-role=token-form]").addEventListener("submit", (ev) => {
+    ev.preventDefault();
+    sessionStorage.setItem(TOKEN_KEY, $("[data-role=token-input]").value.trim());
+    location.reload();
+  });
+  $("[data-role=token-forget]").hidden = !token();
+  $("[data-role=token-forget]").addEventListener("click", () => { sessionStorage.removeItem(TOKEN_KEY); location.reload(); });
+
   async function call(path, options = {}) {
-    const response = await fetch(path, { credentials: "same-origin", ...options });
+    const response = await fetch(path, { credentials: "same-origin", ...options, headers: withToken(options.headers) });
     const type = response.headers.get("content-type") || "";
     const body = type.includes("json") ? await response.json() : await response.text();
+    if (response.status === 401) askForToken(body);
     return { ok: response.ok, status: response.status, body };
+  }
+
+  /** An image's URL for an <img>: the file itself, or (with a token, which an <img> cannot send) a blob of it. */
+  async function imageSource(url) {
+    if (!token()) return { src: url, release: () => {} };
+    const response = await fetch(url, { credentials: "same-origin", headers: withToken() });
+    if (response.status === 401) askForToken(await response.json().catch(() => null));
+    if (!response.ok) throw new Error(`the image could not be loaded (${response.status})`);
+    const src = URL.createObjectURL(await response.blob());
+    return { src, release: () => URL.revokeObjectURL(src) };
   }
   const getJSON = (path) => call(path);
   const postJSON = (path, body) => call(path, {
@@ -466,8 +498,9 @@
     }
     async load(url, isCurrent = () => true) {
       const img = new Image();
-      img.src = url;
-      await img.decode();
+      const source = await imageSource(url);
+      img.src = source.src;
+      try { await img.decode(); } finally { source.release(); }
       if (!isCurrent()) return; // another pair was opened meanwhile
       this.img = img; this.w = img.naturalWidth; this.h = img.naturalHeight;
       this.resize(true);

@@ -60,14 +60,15 @@ class Server:
 
 
 @contextlib.contextmanager
-def serving(db: Path):
-    """`mri3d serve` on ``db``, on a free port; up once /api/v1/health answers; stopped by its handle after."""
+def serving(db: Path, *options: str, health_headers: dict | None = None):
+    """`mri3d serve` on ``db`` (with ``options``), on a free port; up once /api/v1/health answers (sent with
+    ``health_headers``); stopped by its handle after."""
     port = free_port()
     mri3d = Path(sys.executable).with_name("mri3d")
     cmd = [str(mri3d)] if mri3d.exists() else [sys.executable, "-c", "from mri3d.cli import main; main()"]
     log = db.parent / "serve.log"
     with open(log, "wb") as out:
-        proc = subprocess.Popen(cmd + ["serve", "--db", str(db), "--host", "127.0.0.1", "--port", str(port)],
+        proc = subprocess.Popen(cmd + ["serve", "--db", str(db), "--host", "127.0.0.1", "--port", str(port), *options],
                                 stdout=out, stderr=subprocess.STDOUT)
     base = f"http://127.0.0.1:{port}"
     try:
@@ -76,7 +77,8 @@ def serving(db: Path):
             if proc.poll() is not None:
                 pytest.fail(f"mri3d serve exited with {proc.returncode}: {log.read_text()[-2000:]}")
             try:
-                with urllib.request.urlopen(f"{base}/api/v1/health", timeout=1) as r:
+                health = urllib.request.Request(f"{base}/api/v1/health", headers=health_headers or {})
+                with urllib.request.urlopen(health, timeout=1) as r:
                     if json.load(r)["status"] == "ok":
                         break
             except (urllib.error.URLError, ConnectionError, TimeoutError):
