@@ -94,6 +94,9 @@ def serve(db_path, host, port, workers, threads, timeout, heavy_processes, heavy
         "accesslog": "-" if access_log else None, "access_log_format": ACCESS_LOG_FORMAT, "errorlog": "-",
         "loglevel": "info", "secure_scheme_headers": {},  # X-Forwarded-*: api/proxy.py, from trusted peers only
         "forwarded_allow_ips": forwarded_allow_ips, "proc_name": "mri3d",
+        # gunicorn >= 25.1 opens a control socket at one path per user ($XDG_RUNTIME_DIR or ~/.gunicorn): two
+        # servers of one user would take it from each other, and mri3d does not use it
+        "control_socket_disable": True,
     }
     import mri3d.api.app  # noqa: F401  imported once here: the forked workers only build their app (~50 ms)
 
@@ -163,7 +166,7 @@ class Mri3dServer(_gunicorn_base()):
 
     def load_config(self):
         for key, value in self.options.items():
-            if value is not None:
+            if value is not None and key in self.cfg.settings:  # a setting this gunicorn does not know is skipped
                 self.cfg.set(key, value)
 
     def load(self):
