@@ -20,8 +20,10 @@ Bounds, each answered with RFC 9457 problem+json:
   and the child running it is killed (the next heavy request gets a fresh one).
 
 Results that depend only on stored data are cached on disk
-(``AUDIT_CACHE_DIR``, default ``<tmp>/mri3d-audit-cache-<uid>``; shared by the
-workers of one machine): a view declares ``cache_key=fn(store, *args,
+(``AUDIT_CACHE_DIR``, default ``$XDG_CACHE_HOME/mri3d/audits``, i.e.
+``~/.cache/mri3d/audits``; shared by the workers of one user on one machine;
+used only when it is a directory of this user's that nobody else can read or
+write, else nothing is cached; keyed by mri3d's version too): a view declares ``cache_key=fn(store, *args,
 **kwargs)``, the version of the data its answer depends on (for the audits:
 the pair's or the drive's images with their current pose ids, pose creation
 times and files, and the drive's ingest and adjustment runs). A new pose, a
@@ -46,7 +48,7 @@ from pathlib import Path
 from flask import current_app, request
 from werkzeug.exceptions import HTTPException
 
-from mri3d.api.context import get_store
+from mri3d.api.context import close_store, get_store
 from mri3d.errors import Mri3dError
 
 HEAVY_DEFAULTS = {"HEAVY_PROCESSES": 0, "HEAVY_QUEUE": 4, "HEAVY_TIMEOUT_S": 120.0, "HEAVY_NICE": 10,
@@ -54,6 +56,7 @@ HEAVY_DEFAULTS = {"HEAVY_PROCESSES": 0, "HEAVY_QUEUE": 4, "HEAVY_TIMEOUT_S": 120
 CHILD_START_TIMEOUT_S = 120.0
 FORWARDED_HEADERS = ("Host", "Content-Type", "Accept", "Accept-Language", "Authorization", "User-Agent")
 
+CACHE_FORMAT = 1  # bump when a cached answer's shape changes without a version change
 _VIEWS: dict[str, object] = {}  # "module:qualname" -> the undecorated view, for the children to look up
 _IN_CHILD = False
 
@@ -138,8 +141,8 @@ class HeavyRunner:
             store = get_store()
             version = cache_key(store, *args, **kwargs)
             if version is not None:
-                cache = ResultCache(self.app.config, (name, _location(store), version, _jsonable(args),
-                                                      _jsonable(kwargs)))
+                cache = ResultCache(self.app.config, (CACHE_FORMAT, _code_version(), name, _location(store), version,
+                                                      _jsonable(args), _jsonable(kwargs)))
                 hit = cache.get()
                 if hit is not None:
                     return hit
@@ -147,6 +150,7 @@ class HeavyRunner:
             result = view(*args, **kwargs)
         else:
             task = Task(name, _portable_files(args), _portable_files(kwargs), RequestCopy.of_current())
+            close_store()  # a pooled (PostgreSQL) connection is not held while the child works (up to the budget)
             result = self.pool.run(task, float(self.app.config["HEAVY_TIMEOUT_S"]))
         if cache is not None:
             cache.put(result)
@@ -294,6 +298,9 @@ class ChildPool:
                 raise HeavyUnavailable("heavy-failed", "Heavy worker failed",
                                        "the process running this request ended before answering; retry",
                                        self.retry_after_s) from exc
+            except BaseException:
+                child.kill()  # whatever else interrupted the exchange (pickling, an interrupt): never reuse it
+                raise
         self._give_back(child)
         if status == "ok":
             return payload
@@ -355,11 +362,16 @@ class _Child:
                               name="mri3d-heavy")
         process.start()
         child_end.close()
-        if not parent_end.poll(CHILD_START_TIMEOUT_S) or parent_end.recv() != "ready":
-            process.kill()
+        child = cls(process, parent_end)
+        try:
+            ready = parent_end.poll(CHILD_START_TIMEOUT_S) and parent_end.recv() == "ready"
+        except (EOFError, OSError):
+            ready = False  # it ended while starting (its app factory failed: its log says why)
+        if not ready:
+            child.kill()
             raise HeavyUnavailable("heavy-failed", "Heavy worker failed", "a heavy worker process did not start",
                                    10)
-        return cls(process, parent_end)
+        return child
 
     def kill(self) -> None:
         try:
@@ -464,17 +476,51 @@ def _jsonable(value):
     return value
 
 
+def _code_version() -> str:
+    """mri3d's version: an upgrade does not serve answers an older version cached."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("mri3d")
+    except PackageNotFoundError:
+        return "unknown"
+
+
+def default_cache_dir() -> Path:
+    """``$XDG_CACHE_HOME/mri3d/audits`` (default ``~/.cache/mri3d/audits``): the user's own, not a shared /tmp."""
+    base = os.environ.get("XDG_CACHE_HOME") or (Path.home() / ".cache")
+    return Path(base) / "mri3d" / "audits"
+
+
+def private_folder(folder: Path) -> bool:
+    """Create ``folder`` (mode 0700) if missing; True only if it is a real directory (not a symlink) owned by this
+    user that nobody else may write or read: a cache anyone else can write could serve forged answers, and
+    pruning a folder one was pointed at could delete others' files."""
+    import stat
+
+    try:
+        folder.parent.mkdir(parents=True, exist_ok=True, mode=0o700)
+        folder.mkdir(mode=0o700, exist_ok=True)
+        st = os.lstat(folder)
+    except OSError:
+        return False
+    return stat.S_ISDIR(st.st_mode) and st.st_uid == os.getuid() and not st.st_mode & 0o077
+
+
 class ResultCache:
-    """One cached answer on disk: ``<dir>/<sha256 of the key>.json``, written atomically."""
+    """One cached answer on disk: ``<dir>/<sha256 of the key>.json``, written atomically, in a private folder
+    (:func:`private_folder`; any other folder is not used: no caching)."""
 
     def __init__(self, config, key):
-        folder = config.get("AUDIT_CACHE_DIR") or Path(tempfile.gettempdir()) / f"mri3d-audit-cache-{os.getuid()}"
-        self.folder = Path(folder)
+        self.folder = Path(config.get("AUDIT_CACHE_DIR") or default_cache_dir())
+        self.usable = private_folder(self.folder)
         self.max_files = int(config.get("AUDIT_CACHE_FILES", 512))
         digest = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()
         self.path = self.folder / f"{digest}.json"
 
     def get(self):
+        if not self.usable:
+            return None
         try:
             return json.loads(self.path.read_text())
         except (OSError, ValueError):
@@ -485,15 +531,22 @@ class ResultCache:
             text = json.dumps(_jsonable(result))
         except (TypeError, ValueError):
             return  # not JSON data (a Response): not cached
+        if not self.usable:
+            return
+        tmp = None
         try:
-            self.folder.mkdir(parents=True, exist_ok=True)
             fd, tmp = tempfile.mkstemp(dir=self.folder, prefix=".tmp-")
             with os.fdopen(fd, "w") as fh:
                 fh.write(text)
             os.replace(tmp, self.path)
+            tmp = None
             self._prune()
         except OSError:
             return  # a cache that cannot be written is no cache
+        finally:
+            if tmp is not None:
+                with contextlib.suppress(OSError):
+                    os.unlink(tmp)
 
     def _prune(self) -> None:
         files = sorted(self.folder.glob("*.json"), key=lambda p: p.stat().st_mtime)

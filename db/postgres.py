@@ -33,7 +33,15 @@ from mri3d.db.store import Store, Transaction, _Reads
 __all__ = ["SCHEMES", "PostgresStore", "PostgresTransaction", "redact", "release"]
 
 SCHEMES = ("postgresql", "postgres")
-POOL_MAX_SIZE = int(os.environ.get("MRI3D_PG_POOL_SIZE", "8"))  # connections per process
+POOL_MAX_SIZE = 8  # connections per process and URL, unless $MRI3D_PG_POOL_SIZE (mri3d serve sets it)
+
+
+def pool_size() -> int:
+    """Connections a process's pool may open: $MRI3D_PG_POOL_SIZE (read when a pool is made), else 8."""
+    try:
+        return max(int(os.environ.get("MRI3D_PG_POOL_SIZE", POOL_MAX_SIZE)), 1)
+    except ValueError:
+        return POOL_MAX_SIZE
 CONNECT_TIMEOUT_S = 10
 
 # Messages of the CHECK constraints, as SQLite's triggers word them.
@@ -84,7 +92,7 @@ class _Pool:
     def __init__(self, url: str):
         with psycopg.connect(url, connect_timeout=CONNECT_TIMEOUT_S):  # fail fast with the server's reason
             pass
-        self.pool = ConnectionPool(url, min_size=1, max_size=POOL_MAX_SIZE, open=True, name=redact(url),
+        self.pool = ConnectionPool(url, min_size=1, max_size=pool_size(), open=True, name=redact(url),
                                    kwargs={"autocommit": True, "row_factory": dict_row,
                                            "connect_timeout": CONNECT_TIMEOUT_S})
         self.migrated = False

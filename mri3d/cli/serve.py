@@ -68,12 +68,19 @@ def serve(db_path, host, port, workers, threads, timeout, heavy_processes, heavy
     images_dir = _images_dir()
     if not 1 <= port <= 65535:  # checked here, not by click, so that it is one line like every other refusal
         raise InputError(f"{port} is not a TCP port (1-65535)", "port")
+    check_forwarded_allow_ips(forwarded_allow_ips)
     check_port_free(host, port)
+    # a worker's threads, its heavy requests' threads and one spare: no thread waits for a PostgreSQL connection
+    os.environ.setdefault("MRI3D_PG_POOL_SIZE", str(threads + heavy_threads(heavy_processes, heavy_queue) + 1))
     with open_store(db_path) as store:  # create and migrate before the workers fork
         from mri3d.relocalize.retrieval import index_for
 
         index_for(store)  # build the relocalisation index now, not in the first query (4 s at 10,000 images)
         warning = exposure_warning(store, host)
+    if "://" in str(db_path):  # the workers fork from this process: no pool (threads, sessions) left in it
+        from mri3d.db.postgres import release
+
+        release(str(db_path))
     if warning:
         click.echo(warning, err=True)
     config = {
@@ -134,6 +141,17 @@ def check_port_free(host: str, port: int) -> None:
         except OSError as exc:
             reason = "already in use" if exc.errno == 98 else (exc.strerror or str(exc))
             raise InputError(f"cannot listen on {_url_host(host)}:{port}: {reason}", "port") from None
+
+
+def check_forwarded_allow_ips(value: str) -> None:
+    """InputError naming --forwarded-allow-ips unless every entry is '*', an IP address or a network."""
+    from mri3d.api.proxy import TrustedProxyFix
+
+    try:
+        TrustedProxyFix(None, 1, value)
+    except ValueError as exc:
+        raise InputError(f"must be '*' or comma-separated IP addresses or networks: {exc}",
+                         "forwarded_allow_ips") from None
 
 
 def public_origin(public_url: str | None, host: str, port: int, proxy_hops: int) -> str:

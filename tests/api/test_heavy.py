@@ -147,3 +147,26 @@ def test_a_relocalisation_in_the_heavy_process_answers_as_inline(app, karlsruhe_
         assert np.allclose(pooled.get_json()["position"]["enu_m"], inline.get_json()["position"]["enu_m"])
     else:
         assert pooled.get_json()["detail"] == inline.get_json()["detail"]
+
+
+def test_the_audit_cache_is_used_only_in_a_private_folder(tmp_path):
+    """A folder others can write (or a symlink to one) could serve forged audits, and pruning it would delete
+    what it points at: such a cache is not used."""
+    import os
+
+    from mri3d.api.heavy import ResultCache
+
+    own = ResultCache({"AUDIT_CACHE_DIR": str(tmp_path / "own")}, ["k"])
+    assert own.usable and (os.stat(tmp_path / "own").st_mode & 0o777) == 0o700
+    own.put({"a": 1})
+    assert own.get() == {"a": 1}
+    shared = tmp_path / "shared"
+    shared.mkdir()
+    shared.chmod(0o777)
+    (shared / "other.json").write_text("{}")
+    open_cache = ResultCache({"AUDIT_CACHE_DIR": str(shared), "AUDIT_CACHE_FILES": 0}, ["k"])
+    open_cache.put({"a": 2})
+    assert not open_cache.usable and open_cache.get() is None and (shared / "other.json").exists()
+    (tmp_path / "link").symlink_to(tmp_path / "own")
+    assert not ResultCache({"AUDIT_CACHE_DIR": str(tmp_path / "link")}, ["k"]).usable
+

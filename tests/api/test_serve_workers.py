@@ -183,6 +183,20 @@ def test_forwarded_headers_count_only_from_the_trusted_proxy(karlsruhe_db):
     assert next_link(untrusting, forwarded, "10.0.0.1").startswith("/api/v1/pairs?")   # 0 hops: no one
 
 
+def test_trusted_proxies_may_be_networks_and_ipv4_mapped_peers_count_as_ipv4(karlsruhe_db):
+    app = create_app({"DB_PATH": str(karlsruhe_db), "TESTING": True, "PUBLIC_URL": "", "PROXY_HOPS": 1,
+                      "FORWARDED_ALLOW_IPS": "10.0.0.0/8,127.0.0.1"})
+    forwarded = {"X-Forwarded-Prefix": "/mri3d"}
+    assert next_link(app, forwarded, "10.200.3.4").startswith("/mri3d/api/v1/pairs?")
+    assert next_link(app, forwarded, "::ffff:127.0.0.1").startswith("/mri3d/api/v1/pairs?")
+    assert next_link(app, forwarded, "11.0.0.1").startswith("/api/v1/pairs?")
+    assert next_link(app, forwarded, "not-an-address").startswith("/api/v1/pairs?")
+    bad = subprocess.run([MRI3D, "serve", "--db", str(karlsruhe_db), "--port", str(free_port()),
+                          "--forwarded-allow-ips", "10.0.0.0/33"], capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and bad.stderr.startswith("mri3d: error: forwarded_allow_ips:")
+    assert bad.stderr.strip().count("\n") == 0
+
+
 def test_serving_every_interface_without_a_token_warns_loudly(karlsruhe_db, tmp_path):
     db = copy_db(karlsruhe_db, tmp_path / "open.sqlite")
     log = tmp_path / "serve.log"
