@@ -7,6 +7,7 @@ from marshmallow import RAISE
 
 from mri3d.api import auth
 from mri3d.api.context import get_store
+from mri3d.api.heavy import heavy
 from mri3d.api.measure_schemas import (
     EXAMPLE_CONTROL_POINTS,
     EXAMPLE_K,
@@ -104,7 +105,9 @@ Each check point is measured as `/measure/point` or `/measure/points` would
 and compared with its true coordinates (`xyz` in `crs`, x/easting first, or
 `"crs": "enu"`): the E, N, U error, the object distance, error/sigma and
 NEES per point; mean, RMS and largest error. A figure that is not finite is
-null (strict JSON).""")
+null (strict JSON). Up to 100 matched points: it runs in the heavy pool
+(503 `heavy-busy` / `heavy-timeout` like the audits).""")
+@heavy
 def check_accuracy(body):
     store = get_store()
     return accuracy.accuracy_table(store, accuracy.checkpoints_from(body, store))

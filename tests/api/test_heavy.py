@@ -149,6 +149,18 @@ def test_a_relocalisation_in_the_heavy_process_answers_as_inline(app, karlsruhe_
         assert pooled.get_json()["detail"] == inline.get_json()["detail"]
 
 
+def test_a_check_point_table_runs_in_the_heavy_process_and_answers_as_inline(app):
+    body = {"crs": "enu", "points": [{"id": "P1", "pair_id": 2, "left_px": [420.0, 270.0], "xyz": [8.5, 1.8, -1.4]},
+                                     {"id": "P2", "pair_id": 1, "left_px": [420.0, 270.0], "xyz": [7.0, 1.0, -1.0]}]}
+    tasks = app.extensions["mri3d_heavy"].pool.tasks
+    pooled = app.test_client().post("/api/v1/accuracy", json=body)
+    assert app.extensions["mri3d_heavy"].pool.tasks == tasks + 1
+    inline = create_app({"DB_PATH": app.config["DB_PATH"], "TESTING": True}).test_client().post("/api/v1/accuracy",
+                                                                                                 json=body)
+    assert pooled.status_code == inline.status_code == 200, pooled.get_data(as_text=True)
+    assert pooled.get_json() == inline.get_json()
+
+
 def test_the_audit_cache_is_used_only_in_a_private_folder(tmp_path):
     """A folder others can write (or a symlink to one) could serve forged audits, and pruning it would delete
     what it points at: such a cache is not used."""
