@@ -90,8 +90,6 @@ class _Pool:
     """A connection pool of one process for one URL, and whether its schema is known to be current."""
 
     def __init__(self, url: str):
-        with psycopg.connect(url, connect_timeout=CONNECT_TIMEOUT_S):  # fail fast with the server's reason
-            pass
         self.pool = ConnectionPool(url, min_size=1, max_size=pool_size(), open=True, name=redact(url),
                                    kwargs={"autocommit": True, "row_factory": dict_row,
                                            "connect_timeout": CONNECT_TIMEOUT_S})
@@ -104,6 +102,14 @@ _pools_lock = threading.Lock()
 
 def _pool_for(url: str) -> _Pool:
     key = (url, os.getpid())
+    with _pools_lock:
+        pool = _pools.get(key)
+    if pool is not None:
+        return pool
+    # Fail fast with the server's own reason; outside the lock, so that an unreachable host does not make a
+    # process's threads wait for each other's connect timeouts. (The pool itself connects in the background.)
+    with psycopg.connect(url, connect_timeout=CONNECT_TIMEOUT_S):
+        pass
     with _pools_lock:
         pool = _pools.get(key)
         if pool is None:
