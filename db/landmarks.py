@@ -14,43 +14,23 @@ from __future__ import annotations
 import numpy as np
 from sqlite_utils import Database
 
-from mri3d.db.common import DatabaseError
-
-_UPPER = np.triu_indices(3)
+from mri3d.db.packing import landmark_row, landmarks_from_row, vector_row, vectors_from_rows
 
 
 def put_landmarks(db: Database, image_id: int, keypoint_index, xyz_enu, covariance) -> None:
     """Store (replace) the landmarks of one image: indices (N,), points (N, 3), covariances (N, 3, 3)."""
-    idx = np.ascontiguousarray(np.asarray(keypoint_index, "<u4").ravel())
-    xyz = np.ascontiguousarray(np.asarray(xyz_enu, "<f8").reshape(-1, 3))
-    cov = np.asarray(covariance, float).reshape(-1, 3, 3)
-    if not (len(idx) == len(xyz) == len(cov)):
-        raise DatabaseError(f"image {image_id}: {len(idx)} indices, {len(xyz)} points, {len(cov)} covariances")
-    packed = np.ascontiguousarray(cov[:, _UPPER[0], _UPPER[1]].astype("<f4"))
-    db["landmark"].upsert({"image_id": int(image_id), "count": len(idx), "keypoint_index": idx.tobytes(),
-                           "xyz_enu": xyz.tobytes(), "covariance": packed.tobytes()}, pk="image_id")
+    db["landmark"].upsert(landmark_row(image_id, keypoint_index, xyz_enu, covariance), pk="image_id")
 
 
 def get_landmarks(db: Database, image_id: int) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
     """(keypoint indices (N,) int64, points (N, 3) float64 ENU m, covariances (N, 3, 3) m^2), or None."""
     rows = list(db.query("SELECT count, keypoint_index, xyz_enu, covariance FROM landmark WHERE image_id = ?",
                          [int(image_id)]))
-    if not rows:
-        return None
-    n = rows[0]["count"]
-    idx = np.frombuffer(rows[0]["keypoint_index"], "<u4").astype(np.int64)
-    xyz = np.frombuffer(rows[0]["xyz_enu"], "<f8").reshape(n, 3).copy()
-    packed = np.frombuffer(rows[0]["covariance"], "<f4").reshape(n, 6).astype(float)
-    cov = np.zeros((n, 3, 3))
-    cov[:, _UPPER[0], _UPPER[1]] = packed
-    cov[:, _UPPER[1], _UPPER[0]] = packed
-    return idx, xyz, cov
+    return landmarks_from_row(rows[0]) if rows else None
 
 
 def put_vector(db: Database, image_id: int, vocabulary: str, vector) -> None:
-    v = np.ascontiguousarray(np.asarray(vector, "<f4").ravel())
-    db["retrieval"].upsert({"image_id": int(image_id), "vocabulary": vocabulary, "dim": len(v),
-                            "vector": v.tobytes()}, pk="image_id")
+    db["retrieval"].upsert(vector_row(image_id, vocabulary, vector), pk="image_id")
 
 
 def vectors(db: Database, vocabulary: str, image_ids=None) -> tuple[np.ndarray, np.ndarray]:
@@ -63,11 +43,7 @@ def vectors(db: Database, vocabulary: str, image_ids=None) -> tuple[np.ndarray, 
             return np.zeros(0, np.int64), np.zeros((0, 0), np.float32)
         sql += f" AND image_id IN ({','.join('?' * len(ids))})"
         args += ids
-    rows = list(db.query(sql + " ORDER BY image_id", args))
-    if not rows:
-        return np.zeros(0, np.int64), np.zeros((0, 0), np.float32)
-    ids = np.array([r["image_id"] for r in rows], np.int64)
-    return ids, np.stack([np.frombuffer(r["vector"], "<f4") for r in rows])
+    return vectors_from_rows(list(db.query(sql + " ORDER BY image_id", args)))
 
 
 def generation(db: Database) -> tuple:

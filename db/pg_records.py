@@ -14,12 +14,17 @@ import json
 
 import numpy as np
 
-from mri3d.db.common import DatabaseError, dumps, now_iso
+from mri3d.db.common import dumps, now_iso
+from mri3d.db.packing import (
+    decode_image_row,
+    feature_row,
+    features_from_row,
+    landmark_row,
+    landmarks_from_row,
+    vector_row,
+    vectors_from_rows,
+)
 from mri3d.db.records import ConflictError
-
-_KP = np.dtype("<f4")
-_UPPER = np.triu_indices(3)
-
 
 _BIGINT = (-2**63, 2**63 - 1)
 
@@ -202,29 +207,15 @@ def revoke_token(conn, name: str) -> bool:
 
 
 def put_features(conn, image_id: int, kp, desc, max_side_px: int = 0) -> None:
-    kp = np.ascontiguousarray(np.asarray(kp, _KP).reshape(-1, 2))
-    desc = np.ascontiguousarray(np.asarray(desc, np.uint8).reshape(-1, 128))
-    if len(kp) != len(desc):
-        raise DatabaseError(f"image {image_id}: {len(kp)} keypoints but {len(desc)} descriptors")
-    _upsert(conn, "feature", {"image_id": int(image_id), "count": len(kp), "keypoints": kp.tobytes(),
-                              "descriptors": desc.tobytes(), "max_side_px": int(max_side_px)}, "image_id")
+    _upsert(conn, "feature", feature_row(image_id, kp, desc, max_side_px), "image_id")
 
 
 def put_landmarks(conn, image_id: int, keypoint_index, xyz_enu, covariance) -> None:
-    idx = np.ascontiguousarray(np.asarray(keypoint_index, "<u4").ravel())
-    xyz = np.ascontiguousarray(np.asarray(xyz_enu, "<f8").reshape(-1, 3))
-    cov = np.asarray(covariance, float).reshape(-1, 3, 3)
-    if not (len(idx) == len(xyz) == len(cov)):
-        raise DatabaseError(f"image {image_id}: {len(idx)} indices, {len(xyz)} points, {len(cov)} covariances")
-    packed = np.ascontiguousarray(cov[:, _UPPER[0], _UPPER[1]].astype("<f4"))
-    _upsert(conn, "landmark", {"image_id": int(image_id), "count": len(idx), "keypoint_index": idx.tobytes(),
-                               "xyz_enu": xyz.tobytes(), "covariance": packed.tobytes()}, "image_id")
+    _upsert(conn, "landmark", landmark_row(image_id, keypoint_index, xyz_enu, covariance), "image_id")
 
 
 def put_vector(conn, image_id: int, vocabulary: str, vector) -> None:
-    v = np.ascontiguousarray(np.asarray(vector, "<f4").ravel())
-    _upsert(conn, "retrieval", {"image_id": int(image_id), "vocabulary": vocabulary, "dim": len(v),
-                                "vector": v.tobytes()}, "image_id")
+    _upsert(conn, "retrieval", vector_row(image_id, vocabulary, vector), "image_id")
 
 
 # ---- reads ------------------------------------------------------------------------
@@ -240,11 +231,7 @@ SELECT {", ".join("image." + c for c in _IMAGE_COLUMNS)}, pose.source AS pose_so
 FROM image JOIN pose ON pose.id = image.pose_id JOIN camera ON camera.id = image.camera_id
 JOIN blob ON blob.sha256 = image.blob_sha256 JOIN drive ON drive.id = image.drive_id
 """
-_JSON_COLUMNS = ("T_enu_from_cam", "pose_covariance", "K", "dist", "T_imu_from_cam")
-
-
-def _decode(row: dict) -> dict:
-    return {k: (json.loads(v) if k in _JSON_COLUMNS and v is not None else v) for k, v in row.items()}
+_decode = decode_image_row
 
 
 def get_image(conn, image_id: int) -> dict | None:
@@ -435,12 +422,7 @@ def token_by_hash(conn, sha256_hex: str) -> dict | None:
 
 def get_features(conn, image_id: int):
     row = _one(conn, "SELECT count, keypoints, descriptors FROM feature WHERE image_id = %s", [int(image_id)])
-    if row is None:
-        return None
-    n = row["count"]
-    kp = np.frombuffer(row["keypoints"], _KP).reshape(n, 2).astype(np.float32)
-    desc = np.frombuffer(row["descriptors"], np.uint8).reshape(n, 128).copy()
-    return kp, desc
+    return None if row is None else features_from_row(row)
 
 
 def images_with_features_among(conn, image_ids) -> list[int]:
@@ -461,16 +443,7 @@ def images_missing(conn, table: str) -> list[int]:
 def get_landmarks(conn, image_id: int):
     row = _one(conn, "SELECT count, keypoint_index, xyz_enu, covariance FROM landmark WHERE image_id = %s",
                [int(image_id)])
-    if row is None:
-        return None
-    n = row["count"]
-    idx = np.frombuffer(row["keypoint_index"], "<u4").astype(np.int64)
-    xyz = np.frombuffer(row["xyz_enu"], "<f8").reshape(n, 3).copy()
-    packed = np.frombuffer(row["covariance"], "<f4").reshape(n, 6).astype(float)
-    cov = np.zeros((n, 3, 3))
-    cov[:, _UPPER[0], _UPPER[1]] = packed
-    cov[:, _UPPER[1], _UPPER[0]] = packed
-    return idx, xyz, cov
+    return None if row is None else landmarks_from_row(row)
 
 
 def vectors(conn, vocabulary: str, image_ids=None):
@@ -482,11 +455,7 @@ def vectors(conn, vocabulary: str, image_ids=None):
             return np.zeros(0, np.int64), np.zeros((0, 0), np.float32)
         sql += " AND image_id = ANY(%s::bigint[])"
         args.append(ids)
-    rows = _all(conn, sql + " ORDER BY image_id", args)
-    if not rows:
-        return np.zeros(0, np.int64), np.zeros((0, 0), np.float32)
-    ids_out = np.array([r["image_id"] for r in rows], np.int64)
-    return ids_out, np.stack([np.frombuffer(r["vector"], "<f4") for r in rows])
+    return vectors_from_rows(_all(conn, sql + " ORDER BY image_id", args))
 
 
 def generation(conn) -> tuple:

@@ -8,6 +8,7 @@ import json
 from sqlite_utils import Database
 
 from mri3d.db.common import DatabaseError, dumps, now_iso
+from mri3d.db.packing import decode_image_row
 
 SQLITE_MAX_INTEGER = 2**63 - 1  # a larger id cannot be bound as an SQLite INTEGER (OverflowError)
 
@@ -216,11 +217,7 @@ FROM image JOIN pose ON pose.id = image.pose_id JOIN camera ON camera.id = image
 JOIN blob ON blob.sha256 = image.blob_sha256 JOIN drive ON drive.id = image.drive_id
 """
 
-_JSON_COLUMNS = ("T_enu_from_cam", "pose_covariance", "K", "dist", "T_imu_from_cam")
-
-
-def _decode(row: dict) -> dict:
-    return {k: (json.loads(v) if k in _JSON_COLUMNS and v is not None else v) for k, v in row.items()}
+_decode = decode_image_row
 
 
 def get_image(db: Database, image_id: int) -> dict | None:
