@@ -172,30 +172,41 @@ def sequential(server: Server, calls: list[tuple[str, str, bytes | None]]) -> tu
     return times, statuses
 
 
-def python_throughput(server: Server, calls: list[tuple[str, str, bytes | None]], clients: int,
-                      duration_s: float) -> dict:
-    """``clients`` threads, each with a kept-alive connection, cycling through ``calls`` for ``duration_s``."""
+def run_clients(server: Server, clients: int, duration_s: float, next_request) -> tuple[float, dict, dict]:
+    """``clients`` threads, each with its own kept-alive connection, sending ``next_request(k)()`` -> (name,
+    method, path, body, headers) until ``duration_s`` has passed (``next_request(k)`` makes client k's source).
+    Returns (elapsed s, {name: [latency s]}, {name: {status: count}}); a connection error counts as the status
+    "connection error" and the client reconnects."""
     stop_at = time.perf_counter() + duration_s
     lock = threading.Lock()
-    times: list[float] = []
-    statuses: dict[int, int] = {}
+    times: dict[str, list[float]] = {}
+    statuses: dict[str, dict[str, int]] = {}
 
     def client(k: int) -> None:
+        draw = next_request(k)
         conn = server.connect()
-        mine, seen = [], {}
-        i = k
+        mine: dict[str, list[float]] = {}
+        seen: dict[str, dict[str, int]] = {}
         while time.perf_counter() < stop_at:
-            method, path, body = calls[i % len(calls)]
+            name, method, path, body, headers = draw()
             t0 = time.perf_counter()
-            status, _, _ = request(conn, method, path, body)
-            mine.append(time.perf_counter() - t0)
-            seen[status] = seen.get(status, 0) + 1
-            i += 1
+            try:
+                status = request(conn, method, path, body, headers)[0]
+            except OSError:
+                status = "connection error"
+                conn.close()
+                conn = server.connect()
+            mine.setdefault(name, []).append(time.perf_counter() - t0)
+            counts = seen.setdefault(name, {})
+            counts[str(status)] = counts.get(str(status), 0) + 1
         conn.close()
         with lock:
-            times.extend(mine)
-            for s, n in seen.items():
-                statuses[s] = statuses.get(s, 0) + n
+            for name, t in mine.items():
+                times.setdefault(name, []).extend(t)
+            for name, counts in seen.items():
+                total = statuses.setdefault(name, {})
+                for status, n in counts.items():
+                    total[status] = total.get(status, 0) + n
 
     t0 = time.perf_counter()
     threads = [threading.Thread(target=client, args=(k,)) for k in range(clients)]
@@ -203,10 +214,21 @@ def python_throughput(server: Server, calls: list[tuple[str, str, bytes | None]]
         t.start()
     for t in threads:
         t.join()
-    elapsed = time.perf_counter() - t0
+    return time.perf_counter() - t0, times, statuses
+
+
+def python_throughput(server: Server, calls: list[tuple[str, str, bytes | None]], clients: int,
+                      duration_s: float) -> dict:
+    """``clients`` threads, each with a kept-alive connection, cycling through ``calls`` for ``duration_s``."""
+    def cycle(k: int):
+        position = iter(range(k, 1 << 62))
+        return lambda: ("calls", *calls[next(position) % len(calls)], {})
+
+    elapsed, times, statuses = run_clients(server, clients, duration_s, cycle)
+    latencies = times.get("calls", [])
     return {"tool": "python http.client keep-alive threads", "clients": clients, "duration_s": elapsed,
-            "requests": len(times), "requests_per_s": len(times) / elapsed, "statuses": statuses,
-            "latency_ms": percentiles_ms(times)}
+            "requests": len(latencies), "requests_per_s": len(latencies) / elapsed,
+            "statuses": statuses.get("calls", {}), "latency_ms": percentiles_ms(latencies)}
 
 
 WRK_SCRIPT = """

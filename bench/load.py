@@ -25,8 +25,6 @@ import argparse
 import json
 import sys
 import tempfile
-import threading
-import time
 import uuid
 from pathlib import Path
 
@@ -35,7 +33,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench.http_server import Server, backend, measure_calls, percentiles_ms, provenance, request  # noqa: E402
+from bench.http_server import Server, backend, measure_calls, percentiles_ms, provenance, run_clients  # noqa: E402
 
 DRIVE = "2010_03_09_drive_0023"
 TARGET_PAIRS_P99_MS = 50.0
@@ -88,44 +86,12 @@ def draw(rng: np.random.Generator, measure, photo_body) -> tuple[str, str, str, 
 def run_load(server: Server, clients: int, duration_s: float, seed: int) -> dict:
     measure = measure_calls()
     photo_body = multipart(stored_photo())
-    stop_at = time.perf_counter() + duration_s
-    lock = threading.Lock()
-    times: dict[str, list[float]] = {}
-    statuses: dict[str, dict[str, int]] = {}
 
-    def client(k: int) -> None:
+    def mix(k: int):
         rng = np.random.default_rng(seed + k)
-        conn = server.connect()
-        mine: dict[str, list[float]] = {}
-        seen: dict[str, dict[str, int]] = {}
-        while time.perf_counter() < stop_at:
-            name, method, path, body, headers = draw(rng, measure, photo_body)
-            t0 = time.perf_counter()
-            try:
-                status, _, _ = request(conn, method, path, body, headers)
-            except OSError:
-                status = "connection error"
-                conn.close()
-                conn = server.connect()
-            mine.setdefault(name, []).append(time.perf_counter() - t0)
-            counts = seen.setdefault(name, {})
-            counts[str(status)] = counts.get(str(status), 0) + 1
-        conn.close()
-        with lock:
-            for name, t in mine.items():
-                times.setdefault(name, []).extend(t)
-            for name, counts in seen.items():
-                total = statuses.setdefault(name, {})
-                for s, n in counts.items():
-                    total[s] = total.get(s, 0) + n
+        return lambda: draw(rng, measure, photo_body)
 
-    t0 = time.perf_counter()
-    threads = [threading.Thread(target=client, args=(k,)) for k in range(clients)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
-    elapsed = time.perf_counter() - t0
+    elapsed, times, statuses = run_clients(server, clients, duration_s, mix)
     per = {name: {**percentiles_ms(t), "statuses": statuses[name]} for name, t in sorted(times.items())}
     total = sum(len(t) for t in times.values())
     return {"clients": clients, "duration_s": elapsed, "requests": total, "requests_per_s": total / elapsed,
