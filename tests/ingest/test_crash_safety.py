@@ -247,7 +247,7 @@ def timed_run(manifest: Path, db: Path) -> tuple[float, float]:
 
 
 # Runs the CLI with one function wrapped so that the process SIGKILLs itself at its n-th call.
-FAULT = """
+FAULT_PRELUDE = """
 import os, signal, sys
 point, nth = sys.argv[1], int(sys.argv[2])
 del sys.argv[1:3]
@@ -264,7 +264,10 @@ def after(fn):
         die_on_nth()
         return result
     return wrapped
+"""
+"""The start of every FAULT script: die_on_nth() SIGKILLs the process at its nth call; after(fn) calls it after fn."""
 
+FAULT = FAULT_PRELUDE + """
 from mri3d.db import records
 from sqlite_utils import Database
 real_replace, real_execute = os.replace, Database.execute

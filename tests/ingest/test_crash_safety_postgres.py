@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 
 import pytest
-from test_crash_safety import CLI, N_PAIRS, SEED, Watched, karlsruhe_manifest, named_files, run_watched
+from test_crash_safety import CLI, FAULT_PRELUDE, N_PAIRS, SEED, Watched, karlsruhe_manifest, named_files, run_watched
 
 from tests.db.pg_consistency import check_consistent_pg
 from tests.pgcluster import create_database
@@ -45,24 +45,7 @@ class Target:
 
 
 # Runs the CLI with one function wrapped so that the process SIGKILLs itself at its n-th call.
-FAULT = """
-import os, signal, sys
-point, nth = sys.argv[1], int(sys.argv[2])
-del sys.argv[1:3]
-calls = [0]
-
-def die_on_nth():
-    calls[0] += 1
-    if calls[0] == nth:
-        os.kill(os.getpid(), signal.SIGKILL)
-
-def after(fn):
-    def wrapped(*a, **k):
-        result = fn(*a, **k)
-        die_on_nth()
-        return result
-    return wrapped
-
+FAULT = FAULT_PRELUDE + """
 from mri3d.db import pg_records
 real_replace = os.replace
 if point == "file_renamed":  # a blob file has its name, its rows are not written
