@@ -33,8 +33,8 @@ class PoseMoveRefused(GeometryError):
         super().__init__(reason, "apply")
 
 
-def pose_move(T_current, covariance_current, T_new, covariance_new=None) -> dict:
-    """How far ``T_new`` moves the camera from ``T_current`` (both 4x4 T_enu_from_cam), in metres, degrees, in
+def pose_move(T_enu_from_cam_current, covariance_current, T_enu_from_cam_new, covariance_new=None) -> dict:
+    """How far ``T_enu_from_cam_new`` moves the camera from ``T_enu_from_cam_current`` (4x4), in metres, degrees, in
     units of the current pose's stated sigmas, and whether the two poses are consistent.
 
     The move is d = (c_new - c_current, log(R_new R_current^T)): ENU metres and the small ENU rotation taking
@@ -46,11 +46,11 @@ def pose_move(T_current, covariance_current, T_new, covariance_new=None) -> dict
     time). ``sigma.mahalanobis`` is sqrt(m2). When C is not positive definite the move cannot be tested:
     mahalanobis is None and any non-zero move counts as beyond.
     """
-    T0, T1 = np.asarray(T_current, float), np.asarray(T_new, float)
+    T_old, T_new = np.asarray(T_enu_from_cam_current, float), np.asarray(T_enu_from_cam_new, float)
     C0 = np.asarray(covariance_current, float)
     C = C0 + (np.zeros((6, 6)) if covariance_new is None else np.asarray(covariance_new, float))
-    dt = T1[:3, 3] - T0[:3, 3]
-    theta = so3.log(T1[:3, :3] @ T0[:3, :3].T)
+    dt = T_new[:3, 3] - T_old[:3, 3]  # ENU m
+    theta = so3.log(T_new[:3, :3] @ T_old[:3, :3].T)  # rad, about the ENU axes
     d = np.concatenate([dt, theta])
     sigma = np.sqrt(np.clip(np.diag(C0), 0.0, None))
     try:
@@ -96,14 +96,15 @@ def current_pose(store: Store, image_id: int) -> dict:
 
 
 def _pose_json(frame, pose: dict, current: bool) -> dict:
-    T = np.array(pose["T_enu_from_cam"], float)
+    T_enu_from_cam = np.array(pose["T_enu_from_cam"], float)
     cov = np.array(pose["covariance"], float)
-    lat, lon, h = frame.geodetic_from_enu(T[:3, 3][None])[0]
+    lat, lon, h = frame.geodetic_from_enu(T_enu_from_cam[:3, 3][None])[0]
     sigma = np.sqrt(np.clip(np.diag(cov), 0.0, None))
     return {"id": pose["id"], "source": pose["source"], "created_at": pose["created_at"], "note": pose["note"],
             "current": current,
-            "position": {"lat_deg": float(lat), "lon_deg": float(lon), "h_m": float(h), "enu_m": T[:3, 3].tolist()},
-            "T_enu_from_cam": T.tolist(), "covariance": cov.tolist(),
+            "position": {"lat_deg": float(lat), "lon_deg": float(lon), "h_m": float(h),
+                         "enu_m": T_enu_from_cam[:3, 3].tolist()},
+            "T_enu_from_cam": T_enu_from_cam.tolist(), "covariance": cov.tolist(),
             "sigma": {"enu_m": sigma[:3].tolist(), "attitude_deg": np.degrees(sigma[3:]).tolist()}}
 
 
@@ -133,11 +134,12 @@ def restore_pose(store: Store, image_id: int, pose_id: int, by: str) -> dict:
         if row["pose_id"] == pose_id:
             raise Mri3dError(f"pose {pose_id} is image {image_id}'s current pose already", "pose_id")
         frame = project_frame(tx, row["project_id"])
-        T = np.array(old["T_enu_from_cam"], float)
-        lat, lon, h = (float(v) for v in frame.geodetic_from_enu(T[:3, 3][None])[0])
-        move = pose_move(row["T_enu_from_cam"], row["pose_covariance"], T)
+        T_enu_from_cam = np.array(old["T_enu_from_cam"], float)
+        lat, lon, h = (float(v) for v in frame.geodetic_from_enu(T_enu_from_cam[:3, 3][None])[0])
+        move = pose_move(row["T_enu_from_cam"], row["pose_covariance"], T_enu_from_cam)
         note = f"restored from pose {pose_id} by {by}"
-        new_id = tx.set_current_pose(image_id, old["source"], T, np.array(old["covariance"], float), note,
-                                     lat, lon, h)
+        new_id = tx.set_current_pose(image_id, old["source"], T_enu_from_cam, np.array(old["covariance"], float),
+                                     note, lat, lon, h)
     return {"image_id": image_id, "pose_id": new_id, "restored_from": pose_id, "source": old["source"], "note": note,
-            "position": {"lat_deg": lat, "lon_deg": lon, "h_m": h, "enu_m": T[:3, 3].tolist()}, "move": move}
+            "position": {"lat_deg": lat, "lon_deg": lon, "h_m": h, "enu_m": T_enu_from_cam[:3, 3].tolist()},
+            "move": move}
