@@ -17,13 +17,9 @@ import threading
 from flask import current_app, g
 
 from mri3d.errors import NotFoundError
-from mri3d.storage import Store, open_store
+from mri3d.storage import Store, is_url, open_store
 
 MAX_ID = 2**63 - 1  # SQLite's INTEGER
-
-
-def _is_url(location) -> bool:
-    return "://" in str(location)
 
 
 def _open(config) -> Store:
@@ -77,7 +73,7 @@ def get_store() -> Store:
     """This request's store: the thread's SQLite store, or one opened on first use and closed at teardown."""
     if "store" not in g:
         config = current_app.config
-        if _is_url(config["DB_PATH"]) or not config.get("STORE_PER_THREAD", True):
+        if is_url(str(config["DB_PATH"])) or not config.get("STORE_PER_THREAD", True):
             g.store, g.store_owned = _open(config), True
         else:
             g.store, g.store_owned = _thread_stores().get(config), False

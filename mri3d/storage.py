@@ -8,11 +8,12 @@ from __future__ import annotations
 
 import os
 
+from mri3d.db.common import is_url
 from mri3d.db.locations import connect
 from mri3d.db.store import DatabaseError, Store
 from mri3d.errors import StorageError
 
-__all__ = ["DatabaseError", "Store", "open_store"]  # DatabaseError: a storage failure, like StorageError
+__all__ = ["DatabaseError", "Store", "is_url", "open_store"]  # DatabaseError: a storage failure, like StorageError
 
 
 def open_store(location: str | os.PathLike, create: bool = True, images_dir: str | os.PathLike | None = None):

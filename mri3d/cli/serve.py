@@ -22,7 +22,7 @@ import click
 from mri3d.cli import common
 from mri3d.cli.common import db_option, main, open_store, reports_errors
 from mri3d.cli.tokens import exposure_warning
-from mri3d.db.common import redact
+from mri3d.db.common import is_url, redact
 from mri3d.errors import InputError
 
 ACCESS_LOG_FORMAT = '%(h)s %(t)s "%(r)s" %(s)s %(b)s %(M)sms %(p)s'
@@ -64,7 +64,7 @@ WILDCARD_HOSTS = ("0.0.0.0", "::", "")
 def serve(db_path, host, port, workers, threads, timeout, heavy_processes, heavy_queue, heavy_timeout, public_url,
           proxy_hops, forwarded_allow_ips, access_log, require_token_for_reads):
     """Serve the HTTP API with gunicorn (--workers processes x --threads threads)."""
-    location = db_path if "://" in str(db_path) else os.path.abspath(db_path)
+    location = db_path if is_url(str(db_path)) else os.path.abspath(db_path)
     images_dir = _images_dir()
     if not 1 <= port <= 65535:  # checked here, not by click, so that it is one line like every other refusal
         raise InputError(f"{port} is not a TCP port (1-65535)", "port")
@@ -77,7 +77,7 @@ def serve(db_path, host, port, workers, threads, timeout, heavy_processes, heavy
 
         index_for(store)  # build the relocalisation index now, not in the first query (4 s at 10,000 images)
         warning = exposure_warning(store, host)
-    if "://" in str(db_path):  # the workers fork from this process: no pool (threads, sessions) left in it
+    if is_url(str(db_path)):  # the workers fork from this process: no pool (threads, sessions) left in it
         from mri3d.db.postgres import release
 
         release(str(db_path))
