@@ -139,8 +139,11 @@ def intersect(K, T_world_from_cam, uv_px, sigma_px=0.5, pose_covariance=None,
     Notes
     -----
     Start: the point nearest to all rays (midpoint). Then Gauss-Newton with analytic
-    Jacobians until the update is below max(1e-12 m, 256 eps * largest range), the
-    second term being the floating-point floor for long rays. The problem is solved
+    Jacobians until the update is below max(1e-12 m, 256 eps * largest range / sin(ray
+    angle)), the second term being the floating-point floor of the solution: rounding of
+    the residuals moves X across the rays by ~eps * range, and along them 1 / sin(angle)
+    times more (a long, narrow intersection otherwise cycles at ~1e-11 m and never meets a
+    floor without that factor: 98 m, 0.33 deg, seen on the Karlsruhe drive). The problem is solved
     about the mean projection centre so large world coordinates lose no digits.
     """
     K, R, c = _cameras(K, T_world_from_cam)
@@ -156,11 +159,12 @@ def intersect(K, T_world_from_cam, uv_px, sigma_px=0.5, pose_covariance=None,
     c_local = c - origin
     rays_cam = np.linalg.solve(K, np.column_stack([uv, np.ones(n)])[:, :, None])[:, :, 0]
     directions = np.einsum("nij,nj->ni", R, rays_cam)
-    _require_wide(_max_angle_deg(directions), min_angle_deg, "between the observed rays")
+    start_angle_deg = _max_angle_deg(directions)
+    _require_wide(start_angle_deg, min_angle_deg, "between the observed rays")
 
     X = _midpoint(directions, c_local)
     _require_in_front(_project(K, R, c_local, X)[1], " at the linear start (the rays meet behind it)")
-    X, iterations = _gauss_newton(K, R, c_local, uv, w, X, max_iter)
+    X, iterations = _gauss_newton(K, R, c_local, uv, w, X, max_iter, start_angle_deg)
 
     uv_hat, z = _project(K, R, c_local, X)
     _require_in_front(z, " at the solution")
@@ -184,8 +188,13 @@ def intersect(K, T_world_from_cam, uv_px, sigma_px=0.5, pose_covariance=None,
         iterations=iterations)
 
 
-def _gauss_newton(K, R, c, uv, w, X, max_iter):
-    """Iterate X <- X + (A'WA)^-1 A'W v until the step is negligible; (X, steps)."""
+def _gauss_newton(K, R, c, uv, w, X, max_iter, angle_deg):
+    """Iterate X <- X + (A'WA)^-1 A'W v until the step is negligible; (X, steps).
+
+    Negligible: below max(1e-12 m, 256 eps range / sin(angle)), the floating-point floor of a point seen
+    from ``c`` at the largest ray angle ``angle_deg`` (see :func:`intersect`).
+    """
+    stretch = 1.0 / max(np.sin(np.radians(min(angle_deg, 90.0))), 1e-6)
     def linearize(X, iteration):
         uv_hat, z = _project(K, R, c, X)
         _require_in_front(z, f" during Gauss-Newton step {iteration}")
@@ -193,7 +202,8 @@ def _gauss_newton(K, R, c, uv, w, X, max_iter):
 
     def update(X, dX, iteration):
         X = X + dX
-        return X, float(np.linalg.norm(dX)), max(1e-12, 256 * _EPS * float(np.linalg.norm(X - c, axis=1).max()))
+        return X, float(np.linalg.norm(dX)), max(1e-12, 256 * _EPS * stretch
+                                                 * float(np.linalg.norm(X - c, axis=1).max()))
 
     result = gauss_newton(linearize, update, X, max_iter, weights=w, singular_code="parallel_rays",
                           singular_reason="the normal matrix A'WA is singular", step_unit="m")
@@ -239,9 +249,14 @@ def _midpoint(directions, c):
 
 def _max_angle_deg(vectors):
     """Largest angle between any two of the (n, 3) vectors, degrees."""
-    u = vectors / np.linalg.norm(vectors, axis=1, keepdims=True)
-    cross = np.linalg.norm(np.cross(u[:, None, :], u[None, :, :]), axis=2)
-    return float(np.degrees(np.arctan2(cross, u @ u.T)).max())
+    u = vectors / np.sqrt((vectors * vectors).sum(axis=1))[:, None]
+    i, j = np.triu_indices(len(u), 1)
+    a, b = u[i], u[j]
+    cross = a[:, _NEXT] * b[:, _PREV] - a[:, _PREV] * b[:, _NEXT]       # a x b, the products np.cross forms
+    return float(np.degrees(np.arctan2(np.sqrt((cross * cross).sum(axis=1)), (a * b).sum(axis=1))).max())
+
+
+_NEXT, _PREV = np.array([1, 2, 0]), np.array([2, 0, 1])
 
 
 def _require_in_front(z, where, subject="the point is behind camera {i}"):
@@ -285,14 +300,14 @@ def _cameras(K, T_world_from_cam):
     T = _array(T, "T_world_from_cam", (n, 4, 4))
     K = np.asarray(K, dtype=float)
     K = _array(np.broadcast_to(K, (n, 3, 3)) if K.shape == (3, 3) else K, "K", (n, 3, 3))
-    if not (np.allclose(K[:, 2], [0.0, 0.0, 1.0], rtol=0, atol=1e-12) and np.all(K[:, 1, 0] == 0)
+    if not (np.abs(K[:, 2] - (0.0, 0.0, 1.0)).max() <= 1e-12 and np.all(K[:, 1, 0] == 0)
             and np.all(K[:, 0, 0] > 0) and np.all(K[:, 1, 1] > 0)):
         raise InvalidInput("K", "bad_value", "each K must be upper triangular with fx, fy > 0 "
                                              "and last row (0, 0, 1)")
     R = T[:, :3, :3]
     orthonormal_error = np.abs(np.einsum("nji,njk->nik", R, R) - np.eye(3)).max()
     if (orthonormal_error > 1e-9 or np.any(np.linalg.det(R) <= 0)
-            or not np.allclose(T[:, 3], [0.0, 0.0, 0.0, 1.0], rtol=0, atol=1e-12)):
+            or not np.abs(T[:, 3] - (0.0, 0.0, 0.0, 1.0)).max() <= 1e-12):
         raise InvalidInput("T_world_from_cam", "bad_value", "each pose must be a rigid transform: "
                            f"a rotation (R'R - I max error {orthonormal_error:.3g}) and last row (0, 0, 0, 1)")
     return K, R, T[:, :3, 3]

@@ -219,6 +219,51 @@ def test_matches_gtsam_levenberg_marquardt_run_to_convergence(name):
     np.testing.assert_allclose(intersect(K, T, uv).X, theirs, rtol=0, atol=1e-8)
 
 
+# One point of the Karlsruhe drive (pair 5 of fixtures/karlsruhe, left pixel (699.53, 65.79), its automatic match):
+# 98 m away, rays 0.33 deg apart, 0.0056 px of y-parallax. Gauss-Newton on it cycled at 8.7e-12 m, above the old
+# floor 256 eps * range = 5.6e-12 m, and was refused as not converged. Exact float64 values (hex).
+KARLSRUHE_K = [
+    "0x1.429ebb98c7e28p+9", "0x0.0p+0", "0x1.3dfab6ae7d567p+9",
+    "0x0.0p+0", "0x1.429ebb98c7e28p+9", "0x1.844219652bd3cp+7",
+    "0x0.0p+0", "0x0.0p+0", "0x1.0000000000000p+0",
+    "0x1.429ebb98c7e28p+9", "0x0.0p+0", "0x1.3dfab6ae7d567p+9",
+    "0x0.0p+0", "0x1.429ebb98c7e28p+9", "0x1.844219652bd3cp+7",
+    "0x0.0p+0", "0x0.0p+0", "0x1.0000000000000p+0",
+]
+KARLSRUHE_T = [
+    "-0x1.3719ad5fe4db6p-4", "-0x1.3f478dd135f79p-4", "0x1.fcf56d3aa363ap-1", "0x1.51ccec6106634p+2",
+    "-0x1.fe85649e5f083p-1", "0x1.851fb5524272fp-8", "-0x1.3625f24c8dc30p-4", "-0x1.9f934b7d40f6ap-2",
+    "-0x1.a9def9d5ff82fp-31", "-0x1.fe6edffddcfcfp-1", "-0x1.403455a55f787p-4", "0x1.2538402947052p-4",
+    "0x0.0p+0", "0x0.0p+0", "0x0.0p+0", "0x1.0000000000000p+0",
+    "-0x1.3719ad5fe4db6p-4", "-0x1.3f478dd135f79p-4", "0x1.fcf56d3aa363ap-1", "0x1.4f06b22cfcb0cp+2",
+    "-0x1.fe85649e5f083p-1", "0x1.851fb5524272fp-8", "-0x1.3625f24c8dc30p-4", "-0x1.f3295d60aaf56p-1",
+    "-0x1.a9def9d5ff82fp-31", "-0x1.fe6edffddcfcfp-1", "-0x1.403455a55f787p-4", "0x1.2538400ae5128p-4",
+    "0x0.0p+0", "0x0.0p+0", "0x0.0p+0", "0x1.0000000000000p+0",
+]
+KARLSRUHE_UV = ["0x1.5dc38d868bab6p+9", "0x1.072a53e5f39bfp+6", "0x1.5bd8a7b0c0111p+9", "0x1.071edf0cd7628p+6"]
+
+
+def test_a_long_narrow_real_intersection_converges_to_gtsams_answer():
+    """The floor of the step test scales with 1 / sin(ray angle): the case above converges, to gtsam LM's point."""
+    K = np.array([float.fromhex(v) for v in KARLSRUHE_K]).reshape(2, 3, 3)
+    T = np.array([float.fromhex(v) for v in KARLSRUHE_T]).reshape(2, 4, 4)
+    uv = np.array([float.fromhex(v) for v in KARLSRUHE_UV]).reshape(2, 2)
+    result = intersect(K, T, uv, sigma_px=float.fromhex("0x1.ab6d07c8a0d89p-2"), min_angle_deg=0.25)
+    assert result.intersection_angle_deg == pytest.approx(0.331, abs=1e-3)
+    assert result.ranges_m.max() == pytest.approx(98.4, abs=0.1)
+    cameras, point = gtsam_cameras(K, T), gtsam.symbol("p", 0)
+    graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    for camera, z in zip(cameras, uv):
+        graph.add(gtsam.TriangulationFactorCal3_S2(camera, z, gtsam.noiseModel.Isotropic.Sigma(2, 0.42), point))
+    values.insert(point, gtsam.triangulatePoint3(cameras, list(uv), 1e-9, False))
+    params = gtsam.LevenbergMarquardtParams()
+    params.setRelativeErrorTol(1e-15)
+    params.setAbsoluteErrorTol(1e-15)
+    params.setMaxIterations(100)
+    theirs = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize().atPoint3(point)
+    np.testing.assert_allclose(result.X, theirs, rtol=0, atol=1e-6)
+
+
 @pytest.mark.parametrize("name", ["stereo", "multi_epoch"])
 def test_cov_image_matches_gtsam_marginals(name):
     K, T, X = SCENES[name]()
