@@ -290,6 +290,120 @@ def gaussian_mask(window_px: int, weight_sigma_px: float) -> np.ndarray | None:
     return m
 
 
+@functools.lru_cache(maxsize=64)
+def gaussian_factor(window_px: int, weight_sigma_px: float) -> np.ndarray:
+    """(window_px,) float64 ``e`` with ``gaussian_mask(window_px, weight_sigma_px) == outer(e, e)`` (ones: unweighted).
+
+    The mask is separable, which is what makes :class:`WeightedSums` cheap. Read-only.
+    """
+    r = np.arange(window_px, dtype=np.float64) - window_px // 2
+    e = np.ones(window_px) if weight_sigma_px == 0 else np.exp(-r ** 2 / (4.0 * weight_sigma_px ** 2))
+    e.setflags(write=False)
+    return e
+
+
+FLAT_WINDOW_VARIANCE = 1e-10
+"""A window whose weighted variance is below this times (grey-level range of its region)^2 is flat: no match."""
+
+
+class WeightedSums:
+    """The template-independent part of the masked NCC over one region of an image, for one window size.
+
+    Computes what ``cv2.matchTemplate(region, template, TM_CCOEFF_NORMED, mask=gaussian_mask(...))`` computes
+    (products weighted by ``W = mask**2``, means by ``mask``; :func:`_weighted_ncc_of_patches` is the float64
+    reference), for every template matched in the region, with far less work: the mask is separable
+    (``outer(e, e)``), so the window means ``b`` and the window sums ``sum W (P - b)^2`` come from three
+    separable float64 filters, computed once per region and shared by every template searched in it (the
+    shifted windows of the depth-edge check, the second window, or every point of a pair when the region is
+    the whole image, :class:`PairSums`); a template then costs one plain ``TM_CCORR`` of ``W (T - a)``. The
+    region's grey levels are offset by their mean first (NCC does not change), which keeps the float32
+    correlation and the sums well away from cancellation; ``b`` and the sums are kept in float32
+    after the float64 computation. Agreement on Motorcycle: within 2e-6 of the float64 reference, where OpenCV's
+    own masked matchTemplate (float32 DFTs) is up to 2.6e-4 off it (tests/vision/test_stereo_match.py).
+
+    Window centres are image pixels: ``rows`` = (rmin, rmax) and ``cols`` = (cmin, cmax), inclusive (None:
+    every centre where the window fits); the region read is ``image[rmin - hw:rmax + hw + 1, cmin - hw:cmax +
+    hw + 1]``. A window flatter than ``FLAT_WINDOW_VARIANCE`` (e.g. saturated) scores -1, as OpenCV's NaN/inf
+    answers do in ``_valid_ncc``.
+    """
+
+    def __init__(self, image: np.ndarray, rows: tuple[int, int] | None, cols: tuple[int, int] | None,
+                 window_px: int, weight_sigma_px: float, field: str = "right_rect"):
+        self.hw = hw = window_px // 2
+        rows = (hw, image.shape[0] - 1 - hw) if rows is None else rows
+        cols = (hw, image.shape[1] - 1 - hw) if cols is None else cols
+        self.rows, self.cols = rows, cols
+        region = _gray(image[rows[0] - hw:rows[1] + hw + 1, cols[0] - hw:cols[1] + hw + 1]).astype(np.float64)
+        if not np.all(np.isfinite(region)):
+            raise InputError("has non-finite values in the search strip", field)
+        region -= region.mean()
+        self.region32 = region.astype(np.float32)
+        e = gaussian_factor(window_px, weight_sigma_px)
+        self.W = np.outer(e * e, e * e)
+        self.M = np.outer(e, e) / (float(e.sum()) ** 2)                     # normalised: the weighted mean's
+        sum_m, sum_w = float(e.sum()) ** 2, float((e * e).sum()) ** 2
+        n_r, n_c = rows[1] - rows[0] + 1, cols[1] - cols[0] + 1
+
+        def box(values: np.ndarray, k: np.ndarray) -> np.ndarray:
+            out = cv2.sepFilter2D(values, cv2.CV_64F, k, k, anchor=(0, 0), borderType=cv2.BORDER_CONSTANT)
+            return out[:n_r, :n_c]
+
+        b = box(region, e) / sum_m                                          # mask-weighted window means
+        q2 = box(region * region, e * e) - 2.0 * b * box(region, e * e) + b ** 2 * sum_w   # sum W (P - b)^2
+        span = float(np.abs(region).max()) if region.size else 0.0
+        q2[q2 <= FLAT_WINDOW_VARIANCE * sum_w * (span * span + 1e-300)] = np.nan   # flat: scores -1
+        self.b, self.inv_q = b.astype(np.float32), (1.0 / np.sqrt(q2)).astype(np.float32)
+
+    def memory_bytes(self) -> int:
+        return self.region32.nbytes + self.b.nbytes + self.inv_q.nbytes
+
+    def ncc(self, template: np.ndarray, rows: tuple[int, int], cols: tuple[int, int]) -> np.ndarray:
+        """float64 NCC of ``template`` (float32 grey, window_px square) at the centres ``rows`` x ``cols``
+        (inclusive, inside the region), invalid samples -1, as ``_valid_ncc(cv2.matchTemplate(...))``."""
+        hw = self.hw
+        i0, i1 = rows[0] - self.rows[0], rows[1] - self.rows[0] + 1
+        j0, j1 = cols[0] - self.cols[0], cols[1] - self.cols[0] + 1
+        T = template.astype(np.float64)
+        t = T - float((self.M * T).sum())
+        wt = self.W * t
+        c = cv2.matchTemplate(self.region32[i0:i1 + 2 * hw, j0:j1 + 2 * hw], wt.astype(np.float32), cv2.TM_CCORR)
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            c -= self.b[i0:i1, j0:j1] * np.float32(wt.sum())                  # sum W (T - a)(P - b)
+            c *= self.inv_q[i0:i1, j0:j1]
+            c *= np.float32(1.0 / math.sqrt(float((wt * t).sum()))) if (wt * t).sum() > 0 else np.float32(np.nan)
+        ncc = c.astype(np.float64)
+        ncc[~(np.abs(ncc) <= 1.0 + 1e-4)] = -1.0
+        return np.clip(ncc, -1.0, 1.0, out=ncc)
+
+
+class PairSums:
+    """:class:`WeightedSums` of a whole rectified pair for :func:`match_point`'s default windows.
+
+    Made once per pair (a server keeps it with the rectified images, ``mri3d.measure.cache``), it turns
+    each of a match's dozen searches into one small correlation. The right image's sums for the main window
+    and for the small windows (second window, shifted windows), the left image's for the main window (the
+    back-match). About 12 bytes a pixel per image and window size (float32 grey, means and sums).
+    """
+
+    def __init__(self, left_rect: np.ndarray, right_rect: np.ndarray, window_px: int = 15,
+                 small_window_px: int = CHECK_WINDOW_PX, weight_sigma_px: float | None = None):
+        self.left_rect, self.right_rect = left_rect, right_rect
+        ratio = 0.25 if weight_sigma_px is None else weight_sigma_px / window_px
+        self.window_px, self.ratio = window_px, ratio
+        self.right = {size: WeightedSums(right_rect, None, None, size, ratio * size)
+                      for size in {window_px, small_window_px}}
+        self.left = {window_px: WeightedSums(left_rect, None, None, window_px, ratio * window_px, field="left_rect")}
+
+    def get(self, side: str, size: int, weight_sigma_px: float) -> WeightedSums | None:
+        """The sums of ``side`` ('left', 'right') for ``size`` windows of Gaussian sigma ``weight_sigma_px``, or None."""
+        if not math.isclose(weight_sigma_px, self.ratio * size, rel_tol=1e-12, abs_tol=1e-12):
+            return None
+        return (self.left if side == "left" else self.right).get(size)
+
+    def memory_bytes(self) -> int:
+        return sum(ws.memory_bytes() for ws in (*self.right.values(), *self.left.values()))
+
+
 # ---- the match ----------------------------------------------------------------------------
 
 
@@ -297,7 +411,7 @@ def match_point(left_rect, right_rect, uv_left_rect, window_px=15, min_disparity
                 band_px=2, min_score=MIN_SCORE, max_ambiguity=MAX_AMBIGUITY, min_texture=MIN_TEXTURE,
                 weight_sigma_px=None, check_window_px=CHECK_WINDOW_PX, max_lr_diff_px=MAX_LR_DIFF_PX,
                 shift_window_px=SHIFT_WINDOW_PX, shift_px=SHIFT_PX,
-                max_shift_curvature_px=MAX_SHIFT_CURVATURE_PX) -> Match:
+                max_shift_curvature_px=MAX_SHIFT_CURVATURE_PX, sums: PairSums | None = None) -> Match:
     """Find the conjugate of the left rectified pixel ``uv_left_rect`` (u, v) in the right rectified image.
 
     ``window_px``: odd side of the correlation window. Disparities searched:
@@ -314,13 +428,17 @@ def match_point(left_rect, right_rect, uv_left_rect, window_px=15, min_disparity
     shifted by ``shift_px`` (u, v and diagonals, both ways) from the pixel are
     matched too; the second difference of their disparities across the pixel
     must stay within ``max_shift_curvature_px`` (``None``: no check). See the
-    module docstring for the method, the refusals and ``sigma_px``.
+    module docstring for the method, the refusals and ``sigma_px``. ``sums``: the pair's
+    :class:`PairSums` (made from these two image arrays), which makes the match several times cheaper and
+    does not change it (None: computed over the search strips).
 
     Raises ``InputError`` for unusable arguments and ``GeometryError`` for a
     match that cannot be trusted.
     """
     left = _check_image(left_rect, "left_rect")
     right = _check_image(right_rect, "right_rect")
+    if sums is not None and (sums.left_rect is not left or sums.right_rect is not right):
+        raise InputError("were computed for other images than left_rect and right_rect", "sums")
     try:
         uv = np.asarray(uv_left_rect, dtype=float).reshape(-1)
     except (TypeError, ValueError):
@@ -400,10 +518,9 @@ def match_point(left_rect, right_rect, uv_left_rect, window_px=15, min_disparity
     if cmax - cmin < 2:
         raise GeometryError(f"the disparity range [{dmin:g}, {'border' if dmax is None else f'{dmax:g}'}] px leaves "
                             f"{max(cmax - cmin + 1, 0)} window positions inside the right image (3 needed)", FIELD)
-    strip = _gray(right[rmin - hw:rmax + hw + 1, cmin - hw:cmax + hw + 1])
-    if not np.all(np.isfinite(strip)):
-        raise InputError("has non-finite values in the search strip", "right_rect")
-    ncc = _valid_ncc(cv2.matchTemplate(strip, template, cv2.TM_CCOEFF_NORMED, mask=mask))
+    main_sums = (sums and sums.get("right", window_px, weight_sigma_px)
+                 or WeightedSums(right, (rmin, rmax), (cmin, cmax), window_px, weight_sigma_px))
+    ncc = main_sums.ncc(template, (rmin, rmax), (cmin, cmax))
     n_rows, n_cols = ncc.shape
     # Candidates: the rows strictly inside the band (a peak on its edge rows may lie beyond them).
     top = 1 if n_rows >= 3 else 0
@@ -429,21 +546,36 @@ def match_point(left_rect, right_rect, uv_left_rect, window_px=15, min_disparity
 
     profile = inner.max(axis=0)
     d_forward = u0 - (cmin + j + _parabola_offset(profile, j))   # the integer peak + a parabola, for the checks
+    weight_ratio = weight_sigma_px / window_px
+    right_sums: dict[int, WeightedSums] = {}
+
+    def sums_for(size: int) -> WeightedSums:
+        """Right-image sums for ``size`` windows over every centre the small windows search (made once)."""
+        if size not in right_sums and sums is not None and sums.get("right", size, weight_ratio * size):
+            right_sums[size] = sums.get("right", size, weight_ratio * size)
+        if size not in right_sums:
+            h, reach = size // 2, (shift_px if max_shift_curvature_px is not None else 0)
+            rows = (max(v0 - reach - band_px, h), min(v0 + reach + band_px, hR - 1 - h))
+            cols = (max(u0 - reach - d_hi, h), min(u0 + reach - d_lo, wR - 1 - h))
+            right_sums[size] = WeightedSums(right, rows, cols, size, weight_ratio * size)
+        return right_sums[size]
+
     disagreement = 0.0
     if check_window_px is not None:
-        d_small = _check_second_window(strip, template, ncc, (i, j), check_window_px, weight_sigma_px / window_px,
+        d_small = _check_second_window(sums_for(check_window_px), template, ncc, (i, j), (rmin, rmax), (cmin, cmax),
                                        u0 - cmin)
         disagreement = abs(d_small - d_forward)
     second = _check_ambiguity(profile, j, score, u0 - cmin, max_ambiguity)
     if max_lr_diff_px is not None:
         d_back = _check_left_right(left, right, (cmin + j, rmin + i), d_forward, (d_lo, d_hi), window_px, band_px,
-                                   mask, max_lr_diff_px)
+                                   weight_sigma_px, max_lr_diff_px,
+                                   sums and sums.get("left", window_px, weight_sigma_px))
         disagreement = max(disagreement, abs(d_back - d_forward))
     curvature = 0.0
     if max_shift_curvature_px is not None:
-        curvature = _check_shifted_windows(left, right, (u0, v0), d_forward, (d_lo, d_hi), band_px, shift_window_px,
-                                           shift_px, weight_sigma_px / window_px, max_shift_curvature_px, min_score,
-                                           max_ambiguity, min_texture)
+        curvature = _check_shifted_windows(left, sums_for(shift_window_px), (u0, v0), d_forward, (d_lo, d_hi),
+                                           band_px, shift_window_px, shift_px, weight_ratio, max_shift_curvature_px,
+                                           min_score, max_ambiguity, min_texture)
 
     # Subpixel peak: the quadratic through the matchTemplate samples, then refined on resampled windows.
     two_d = n_rows >= 3
@@ -520,20 +652,20 @@ def _check_ambiguity(profile: np.ndarray, j: int, score: float, d_of_col0: int, 
     return second
 
 
-def _check_second_window(strip: np.ndarray, template: np.ndarray, ncc: np.ndarray, peak: tuple[int, int],
-                         small_px: int, weight_ratio: float, d_of_col0: int) -> float:
+def _check_second_window(sums: WeightedSums, template: np.ndarray, ncc: np.ndarray, peak: tuple[int, int],
+                         rows: tuple[int, int], cols: tuple[int, int], d_of_col0: int) -> float:
     """Refuse when the centre ``small_px`` x ``small_px`` part of the template finds its best match elsewhere.
 
     A window straddling a depth edge is pulled to the disparity of the stronger texture; a smaller window
     centred on the same pixel sees less of the other surface. Both search the same strip and rows; the
-    integer peaks must agree within 1 px in u and v. ``weight_ratio``: Gaussian weight sigma / window side.
+    integer peaks must agree within 1 px in u and v. ``sums``: the right image's sums for the small window
+    (same relative Gaussian weight), covering the main search's window centres ``rows`` x ``cols``.
     Returns the small window's disparity (integer peak + parabola, pixels).
     """
+    small_px = 2 * sums.hw + 1
     margin = (template.shape[0] - small_px) // 2
-    small = np.ascontiguousarray(template[margin:margin + small_px, margin:margin + small_px])
-    sub = np.ascontiguousarray(strip[margin:strip.shape[0] - margin, margin:strip.shape[1] - margin])
-    weights = gaussian_mask(small_px, weight_ratio * small_px) if weight_ratio > 0 else None
-    ncc_small = _valid_ncc(cv2.matchTemplate(sub, small, cv2.TM_CCOEFF_NORMED, mask=weights))
+    small = template[margin:margin + small_px, margin:margin + small_px]
+    ncc_small = sums.ncc(small, rows, cols)
     i2, j2 = (int(k) for k in np.unravel_index(int(np.argmax(ncc_small)), ncc_small.shape))
     i, j = peak
     if abs(j2 - j) > 1 or abs(i2 - i) > 1:
@@ -546,13 +678,15 @@ def _check_second_window(strip: np.ndarray, template: np.ndarray, ncc: np.ndarra
 
 
 def _check_left_right(left: np.ndarray, right: np.ndarray, cr: tuple[int, int], d_forward: float,
-                      d_range: tuple[int, int], window_px: int, band_px: int, mask, max_diff_px: float) -> float:
+                      d_range: tuple[int, int], window_px: int, band_px: int, weight_sigma_px: float,
+                      max_diff_px: float, left_sums: WeightedSums | None = None) -> float:
     """Match the right window at integer (c, r) back into the left image; refuse if it does not return.
 
     The back search covers left columns ``c + d`` for the same integer disparities ``d_range`` and rows
     ``r +- band_px``; its peak disparity (parabola subpixel) must be within ``max_diff_px`` of
     ``d_forward`` (the forward match's disparity at the same integer positions, pixels). Returns the
-    back-match's disparity (``d_forward`` when there is no room to search back).
+    back-match's disparity (``d_forward`` when there is no room to search back). ``left_sums``: the left
+    image's sums for this window (None: computed over the strip).
     """
     c, r = cr
     hw = window_px // 2
@@ -562,8 +696,8 @@ def _check_left_right(left: np.ndarray, right: np.ndarray, cr: tuple[int, int], 
     rmin, rmax = max(r - band_px, hw), min(r + band_px, hL - 1 - hw)
     if cmax - cmin < 2 or rmin > rmax:
         return d_forward  # no room to search back (the forward peak is then at the image border: refused earlier)
-    strip = _gray(left[rmin - hw:rmax + hw + 1, cmin - hw:cmax + hw + 1])
-    profile = _valid_ncc(cv2.matchTemplate(strip, back_template, cv2.TM_CCOEFF_NORMED, mask=mask)).max(axis=0)
+    sums = left_sums or WeightedSums(left, (rmin, rmax), (cmin, cmax), window_px, weight_sigma_px, field="left_rect")
+    profile = sums.ncc(back_template, (rmin, rmax), (cmin, cmax)).max(axis=0)
     jb = int(np.argmax(profile))
     d_back = cmin + jb + _parabola_offset(profile, jb) - c
     if abs(d_back - d_forward) > max_diff_px:
@@ -578,7 +712,7 @@ SHIFT_DIRECTIONS = ((1, 0), (0, 1), (1, 1), (1, -1))
 """Lines through the pixel along which the shifted windows are placed (u, v), both ways."""
 
 
-def _shifted_window_disparity(left: np.ndarray, right: np.ndarray, uc: int, vc: int, d_range: tuple[int, int],
+def _shifted_window_disparity(left: np.ndarray, sums: WeightedSums, uc: int, vc: int, d_range: tuple[int, int],
                               band_px: int, size: int, weights, min_score: float, max_ambiguity: float,
                               min_texture: float) -> float | None:
     """Disparity (integer peak + parabola) of the ``size`` x ``size`` left window centred on (uc, vc), or None.
@@ -586,11 +720,12 @@ def _shifted_window_disparity(left: np.ndarray, right: np.ndarray, uc: int, vc: 
     None (the window abstains) when the window is not inside the left image, its strip has no room, it has
     too little texture, its peak is weak (< ``min_score``), on the edge of the search range or of the row
     band, or ambiguous (second peak / best > ``max_ambiguity``): only a window that determines its own
-    disparity may speak against the match.
+    disparity may speak against the match. ``sums``: the right image's sums for ``size`` windows, covering
+    every centre this window searches.
     """
     hw = size // 2
     hL, wL = left.shape[:2]
-    hR, wR = right.shape[:2]
+    (r_lo, r_hi), (c_lo, c_hi) = sums.rows, sums.cols
     if uc - hw < 0 or uc + hw > wL - 1 or vc - hw < 0 or vc + hw > hL - 1:
         return None
     template = _gray(left[vc - hw:vc + hw + 1, uc - hw:uc + hw + 1])
@@ -598,12 +733,11 @@ def _shifted_window_disparity(left: np.ndarray, right: np.ndarray, uc: int, vc: 
     mean = float((w * template).sum() / w.sum())
     if math.sqrt(float((w * (template - mean) ** 2).sum() / w.sum())) < min_texture:
         return None
-    cmin, cmax = max(uc - d_range[1], hw), min(uc - d_range[0], wR - 1 - hw)
-    rmin, rmax = max(vc - band_px, hw), min(vc + band_px, hR - 1 - hw)
+    cmin, cmax = max(uc - d_range[1], c_lo), min(uc - d_range[0], c_hi)
+    rmin, rmax = max(vc - band_px, r_lo), min(vc + band_px, r_hi)
     if cmax - cmin < 2 or rmin > rmax:
         return None
-    strip = _gray(right[rmin - hw:rmax + hw + 1, cmin - hw:cmax + hw + 1])
-    ncc = _valid_ncc(cv2.matchTemplate(strip, template, cv2.TM_CCOEFF_NORMED, mask=weights))
+    ncc = sums.ncc(template, (rmin, rmax), (cmin, cmax))
     top = 1 if ncc.shape[0] >= 3 else 0
     inner = ncc[top:ncc.shape[0] - top]
     i, j = (int(k) for k in np.unravel_index(int(np.argmax(inner)), inner.shape))
@@ -621,7 +755,7 @@ def _shifted_window_disparity(left: np.ndarray, right: np.ndarray, uc: int, vc: 
     return uc - (cmin + j + _parabola_offset(profile, j))
 
 
-def _check_shifted_windows(left: np.ndarray, right: np.ndarray, uv0: tuple[int, int], d_forward: float,
+def _check_shifted_windows(left: np.ndarray, sums: WeightedSums, uv0: tuple[int, int], d_forward: float,
                            d_range: tuple[int, int], band_px: int, size: int, shift: int, weight_ratio: float,
                            max_px: float, min_score: float, max_ambiguity: float, min_texture: float) -> float:
     """Refuse a pixel whose disparity the windows around it do not determine (near a depth edge).
@@ -640,7 +774,7 @@ def _check_shifted_windows(left: np.ndarray, right: np.ndarray, uv0: tuple[int, 
     weights = gaussian_mask(size, weight_ratio * size) if weight_ratio > 0 else None
     worst = 0.0
     for a, b in SHIFT_DIRECTIONS:
-        ends = [_shifted_window_disparity(left, right, u0 + sign * shift * a, v0 + sign * shift * b, d_range, band_px,
+        ends = [_shifted_window_disparity(left, sums, u0 + sign * shift * a, v0 + sign * shift * b, d_range, band_px,
                                           size, weights, min_score, max_ambiguity, min_texture) for sign in (1, -1)]
         if ends[0] is None or ends[1] is None:
             continue
@@ -715,7 +849,8 @@ class _Resampler:
         self.coeffs = ndimage.spline_filter(region.astype(np.float64), order=3, mode="mirror")
 
     def patches(self, xs: np.ndarray, ys: np.ndarray, hw: int) -> np.ndarray:
-        """(n, 2 hw + 1, 2 hw + 1) windows centred on the n points (xs, ys) of the right image, in one call."""
+        """(n, 2 hw + 1, 2 hw + 1) windows centred on the n points (xs, ys) of the right image, in one call
+        (``scipy.ndimage.map_coordinates``)."""
         g = np.arange(-hw, hw + 1, dtype=np.float64)
         rows = (np.asarray(ys, dtype=np.float64) - self.r0)[:, None, None] + g[None, :, None]
         cols = (np.asarray(xs, dtype=np.float64) - self.c0)[:, None, None] + g[None, None, :]

@@ -862,3 +862,93 @@ def test_shifted_window_arguments():
         with pytest.raises(InputError) as info:
             match_point(img, img, (200, 120), **kwargs)
         assert info.value.field == field
+
+
+# ---- the separable masked NCC (WeightedSums, PairSums) -----------------------------------------
+
+
+def sliding_reference(strip: np.ndarray, template: np.ndarray, mask) -> np.ndarray:
+    """The float64 reference: _weighted_ncc_of_patches on every window of the strip (no OpenCV)."""
+    h, w = template.shape
+    patches = np.lib.stride_tricks.sliding_window_view(strip.astype(np.float64), (h, w))
+    n_r, n_c = patches.shape[:2]
+    return stereo_match._valid_ncc(stereo_match._weighted_ncc_of_patches(patches.reshape(-1, h, w), template, mask)
+                                   .reshape(n_r, n_c))
+
+
+@pytest.mark.parametrize("window, sigma", [(15, 15 / 4), (9, 9 / 4), (15, 0.0)])
+def test_weighted_sums_ncc_equals_the_float64_reference_and_opencv(motorcycle, window, sigma):
+    """On real Motorcycle texture: the separable NCC agrees with the float64 reference to 5e-6 (float32 storage of
+    the means and the correlation) and with OpenCV's masked TM_CCOEFF_NORMED to 5e-4 (OpenCV's own float32 DFTs are
+    up to 2.6e-4 off the reference here), for the whole region and any sub-range of centres."""
+    left = cv2.cvtColor(motorcycle["left"], cv2.COLOR_BGR2GRAY)
+    right = cv2.cvtColor(motorcycle["right"], cv2.COLOR_BGR2GRAY)
+    hw = window // 2
+    mask = stereo_match.gaussian_mask(window, sigma)
+    rows, cols = (300, 306), (200, 500)
+    sums = stereo_match.WeightedSums(right, rows, cols, window, sigma)
+    for u, v in [(420, 303), (610, 250), (350, 120)]:
+        template = left[v - hw:v + hw + 1, u - hw:u + hw + 1].astype(np.float32)
+        got = sums.ncc(template, rows, cols)
+        strip = right[rows[0] - hw:rows[1] + hw + 1, cols[0] - hw:cols[1] + hw + 1].astype(np.float32)
+        reference = sliding_reference(strip, template, mask)
+        opencv = stereo_match._valid_ncc(cv2.matchTemplate(strip, template, cv2.TM_CCOEFF_NORMED, mask=mask))
+        assert got.shape == reference.shape == (7, 301)
+        np.testing.assert_allclose(got, reference, rtol=0, atol=5e-6)
+        np.testing.assert_allclose(got, opencv, rtol=0, atol=5e-4)
+        part = sums.ncc(template, (302, 304), (260, 330))
+        np.testing.assert_allclose(part, reference[2:5, 60:131], rtol=0, atol=5e-6)
+
+
+def test_weighted_sums_whole_image_and_flat_windows():
+    """Whole-image sums answer like strip sums; windows in a saturated patch score -1 (OpenCV: NaN/inf -> -1)."""
+    rng = np.random.default_rng(3)
+    image = cv2.GaussianBlur(rng.uniform(0, 255, (80, 200)).astype(np.uint8), (5, 5), 1.5)
+    image[30:60, 80:130] = 255
+    whole = stereo_match.WeightedSums(image, None, None, 9, 9 / 4)
+    assert whole.rows == (4, 75) and whole.cols == (4, 195)
+    template = image[10:19, 20:29].astype(np.float32)
+    rows, cols = (40, 50), (60, 150)
+    strip = image[36:55, 56:155].astype(np.float32)
+    reference = sliding_reference(strip, template, stereo_match.gaussian_mask(9, 9 / 4))
+    got = whole.ncc(template, rows, cols)
+    np.testing.assert_allclose(got, reference, rtol=0, atol=5e-6)
+    flat = got[:, 90 - 60:121 - 60]        # centres whose window lies inside the saturated patch
+    assert np.all(flat == -1.0)
+    assert np.all(reference[:, 90 - 60:121 - 60] == -1.0)   # the reference divides by zero there too
+    assert (got > -1).sum() > 0.5 * got.size
+
+
+def test_pair_sums_do_not_change_the_match(motorcycle):
+    """match_point with the pair's PairSums gives the same answers and refusals as without, at 60 seeded pixels;
+    positions and sigmas within what the subpixel refinement's stopping rule (steps < 1e-3 px) leaves open."""
+    left, right = motorcycle["left"], motorcycle["right"]
+    sums = stereo_match.PairSums(left, right)
+    rng = np.random.default_rng(SEED + 1)
+    answered = 0
+    for u, v in zip(rng.integers(20, left.shape[1] - 20, 60), rng.integers(20, left.shape[0] - 20, 60)):
+        outcomes = []
+        for s in (None, sums):
+            try:
+                outcomes.append(match_point(left, right, (int(u), int(v)), max_disparity_px=270, sums=s))
+            except GeometryError as exc:
+                outcomes.append(exc.reason)
+        plain, fast = outcomes
+        assert type(plain) is type(fast)
+        if isinstance(plain, Match):
+            answered += 1
+            np.testing.assert_allclose(fast.uv_right_rect, plain.uv_right_rect, rtol=0, atol=2e-3)
+            assert fast.sigma_px == pytest.approx(plain.sigma_px, rel=2e-3)
+        else:
+            assert fast.split(":")[0] == plain.split(":")[0]
+    assert answered >= 20
+
+
+def test_pair_sums_of_other_images_are_refused(motorcycle):
+    sums = stereo_match.PairSums(motorcycle["left"], motorcycle["right"])
+    with pytest.raises(InputError) as exc:
+        match_point(motorcycle["left"].copy(), motorcycle["right"], (400, 300), max_disparity_px=270, sums=sums)
+    assert exc.value.field == "sums"
+    assert sums.get("right", 15, 15 / 4) is not None and sums.get("right", 15, 2.0) is None
+    h, w = motorcycle["left"].shape[:2]
+    assert sums.memory_bytes() == sum(4 * h * w + 2 * 4 * (h - 2 * hw) * (w - 2 * hw) for hw in (7, 7, 4))
