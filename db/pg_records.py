@@ -24,7 +24,7 @@ from mri3d.db.packing import (
     vector_row,
     vectors_from_rows,
 )
-from mri3d.db.records import ConflictError
+from mri3d.db.records import PAIR_SQL, ConflictError
 
 _BIGINT = (-2**63, 2**63 - 1)
 
@@ -248,9 +248,7 @@ def get_images(conn, image_ids) -> list[dict]:
 
 
 def get_pair(conn, pair_id: int) -> dict | None:
-    return _one(conn, "SELECT pair.*, drive.name AS drive_name, drive.project_id, drive.time_scale, "
-                      "drive.time_origin_s FROM pair JOIN drive ON drive.id = pair.drive_id WHERE pair.id = %s",
-                [pair_id])
+    return _one(conn, PAIR_SQL + " WHERE pair.id = %s", [pair_id])
 
 
 def get_project(conn, project_id: int) -> dict | None:

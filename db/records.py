@@ -237,16 +237,26 @@ def get_images(db: Database, image_ids: list[int]) -> list[dict]:
     return [by_id[i] for i in ids if i in by_id]
 
 
+PAIR_SQL = """
+SELECT pair.*, drive.name AS drive_name, drive.project_id, drive.time_scale, drive.time_origin_s,
+       li.pose_id AS left_pose_id, li.camera_id AS left_camera_id, lp.created_at AS left_pose_created_at,
+       ri.pose_id AS right_pose_id, ri.camera_id AS right_camera_id, rp.created_at AS right_pose_created_at
+FROM pair JOIN drive ON drive.id = pair.drive_id
+JOIN image li ON li.id = pair.left_image_id JOIN pose lp ON lp.id = li.pose_id
+JOIN image ri ON ri.id = pair.right_image_id JOIN pose rp ON rp.id = ri.pose_id
+"""
+"""A pair with its drive's name, project and time scale, and each image's current pose and camera row ids (what
+names a camera's current state: pose and camera rows never change, a new pose is a new row). Both backends."""
+
+
 def get_pair(db: Database, pair_id: int) -> dict | None:
-    """The pair row with its drive's name, project and time scale (images by id only)."""
-    rows = list(db.query("SELECT pair.*, drive.name AS drive_name, drive.project_id, drive.time_scale, "
-                         "drive.time_origin_s FROM pair JOIN drive ON drive.id = pair.drive_id WHERE pair.id = ?",
-                         [pair_id]))
+    """The pair row (``PAIR_SQL``; images by id only)."""
+    rows = list(db.query(PAIR_SQL + " WHERE pair.id = ?", [pair_id]))
     return rows[0] if rows else None
 
 
 def get_project(db: Database, project_id: int) -> dict | None:
-    rows = list(db["project"].rows_where("id = ?", [project_id]))
+    rows = list(db.query("SELECT * FROM project WHERE id = ?", [project_id]))
     return rows[0] if rows else None
 
 

@@ -161,7 +161,8 @@ class _Reads:
 
     def get_pair(self, pair_id: int) -> dict | None:
         """Pair row (id, drive_id, left_image_id, right_image_id, t_s, frame) with drive_name, project_id,
-        time_scale and time_origin_s, or None."""
+        time_scale, time_origin_s and each side's current pose (``left_pose_id``, ``left_camera_id``,
+        ``left_pose_created_at``, the same for ``right_``), or None."""
         return records.get_pair(self._db, pair_id)
 
     def pair_of_image(self, image_id: int) -> dict | None:

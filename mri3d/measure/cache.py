@@ -11,12 +11,20 @@ millisecond for the match itself, so a server keeps them here:
   and both rectified images, keyed by the store's location and both images' camera
   ids, pose ids and files. Poses are append-only rows: an adjusted, resected or
   restored pose is a new pose id, so the key changes and the next measurement
-  uses the new pose.
+  uses the new pose;
+- :data:`MATCH_SUMS`: a pair's :class:`~mri3d.vision.stereo_match.PairSums` (the window means and sums of
+  both rectified images that make a match a dozen small correlations), same key, about 36 bytes a
+  rectified pixel (19 MB for a 1344 x 391 pair).
 
-Both are LRU caches bounded by bytes (numpy ``nbytes``; a rectification's maps
+- :data:`CAMERAS`: a stored image's camera and current pose as the measurement reads them, keyed by the
+  database's location, the image, pose and camera row ids and the pose's creation time (read with the
+  pair in one query; pose and camera rows never change, so a new pose is a new key).
+
+All are LRU caches bounded by bytes (numpy ``nbytes``; a rectification's maps
 counted when built), thread-safe, and per process (a gunicorn worker fills its own
 after the fork). Sizes: ``$MRI3D_IMAGE_CACHE_MB`` (default 256) and
-``$MRI3D_RECTIFIED_CACHE_MB`` (default 256); 0 disables a cache.
+``$MRI3D_RECTIFIED_CACHE_MB`` (default 256) and ``$MRI3D_MATCH_CACHE_MB`` (default 256); 0 disables a
+cache.
 """
 
 from __future__ import annotations
@@ -111,9 +119,13 @@ def _budget(variable: str, default_mb: int) -> int:
 
 GRAY_IMAGES = ByteLRU(_budget("MRI3D_IMAGE_CACHE_MB", 256), _nbytes)
 RECTIFIED_PAIRS = ByteLRU(_budget("MRI3D_RECTIFIED_CACHE_MB", 256), _nbytes)
+CAMERAS = ByteLRU(16 * 1024 * 1024, lambda camera: 2048)
+MATCH_SUMS = ByteLRU(_budget("MRI3D_MATCH_CACHE_MB", 256), lambda sums: sums.memory_bytes())
 
 
 def clear_all() -> None:
     """Empty every measurement cache of this process (tests; after a fork that should not share them)."""
     GRAY_IMAGES.clear()
     RECTIFIED_PAIRS.clear()
+    MATCH_SUMS.clear()
+    CAMERAS.clear()

@@ -27,9 +27,9 @@ from mri3d.db.store import SUFFIXES, Store
 from mri3d.errors import GeometryError, InputError, NotFoundError, StorageError
 from mri3d.frames.geodesy import LocalFrame, crs_from_geodetic, transformation_description
 from mri3d.frames.rotations import skew
-from mri3d.measure.cache import GRAY_IMAGES, RECTIFIED_PAIRS
+from mri3d.measure.cache import CAMERAS, GRAY_IMAGES, MATCH_SUMS, RECTIFIED_PAIRS
 from mri3d.vision.rectification import PairRectification, rectification_for_pair, undistorted_pixels
-from mri3d.vision.stereo_match import match_point
+from mri3d.vision.stereo_match import PairSums, match_point
 
 DEFAULT_SIGMA_PX = 0.5
 MIN_RANGE_M = 1.0  # the matcher searches disparities up to those of a point this close
@@ -69,6 +69,22 @@ def load_camera(store: Store, image_id: int, pair_id: int | None = None) -> Stor
         T_enu_from_cam=np.array(row["T_enu_from_cam"]), covariance=np.array(row["pose_covariance"]),
         path=str(store.blob_path(row["blob_sha256"], SUFFIXES[row["media_type"]])), project_id=row["project_id"],
         pose_id=row.get("pose_id"), camera_id=row.get("camera_id"))
+
+
+def pair_cameras(store: Store, pair_row: dict) -> tuple[StoredCamera, StoredCamera]:
+    """Both cameras of a pair row from ``store.get_pair`` (which names each side's current pose), read from the
+    database once per process for each pose (``mri3d.measure.cache.CAMERAS``)."""
+    def side(name: str) -> StoredCamera:
+        key = (store.location, str(store.images_dir), pair_row[f"{name}_image_id"], pair_row[f"{name}_pose_id"],
+               pair_row[f"{name}_camera_id"], str(pair_row[f"{name}_pose_created_at"]))
+        return CAMERAS.get_or_compute(key, lambda: load_camera(store, pair_row[f"{name}_image_id"], pair_row["id"]))
+
+    left, right = side("left"), side("right")
+    if (left.pose_id, right.pose_id) != (pair_row["left_pose_id"], pair_row["right_pose_id"]):
+        CAMERAS.clear()  # a pose was replaced between the two reads: read both again, uncached
+        left, right = (load_camera(store, pair_row["left_image_id"], pair_row["id"]),
+                       load_camera(store, pair_row["right_image_id"], pair_row["id"]))
+    return left, right
 
 
 def check_pixel(camera: StoredCamera, px, field_name: str) -> np.ndarray:
@@ -172,8 +188,7 @@ def measure_in_pair(store: Store, pair_id: int, left_px, right_px=None, sigma_px
     row = store.get_pair(check_id(pair_id, "pair_id"))
     if row is None:
         raise NotFoundError(f"no pair with id {pair_id}", "pair_id")
-    left, right = (load_camera(store, row["left_image_id"], row["id"]),
-                   load_camera(store, row["right_image_id"], row["id"]))
+    left, right = pair_cameras(store, row)
     uv_left = check_pixel(left, left_px, "left_px")
     sigma = _check_sigma(sigma_px)
     rect = cached_rectification(left, right)
@@ -184,7 +199,8 @@ def measure_in_pair(store: Store, pair_id: int, left_px, right_px=None, sigma_px
         max_disparity = (rect.K_rect[0, 0] * rect.baseline_m / MIN_RANGE_M
                          + abs(rect.K_left[0, 2] - rect.K_right[0, 2]) * rect.identity)
         try:
-            match = match_point(left_img, right_img, uv_left_rect, max_disparity_px=max_disparity)
+            match = match_point(left_img, right_img, uv_left_rect, max_disparity_px=max_disparity,
+                                sums=pair_sums(left, right, left_img, right_img))
         except GeometryError as exc:
             raise GeometryError(f"no trustworthy match for this point: {exc.reason}", "left_px") from exc
         uv_right_rect = match.uv_right_rect
@@ -241,6 +257,16 @@ def rectified_images(left: StoredCamera, right: StoredCamera) -> tuple[np.ndarra
         return images
 
     return RECTIFIED_PAIRS.get_or_compute(_pair_key(left, right, "images"), compute)
+
+
+def pair_sums(left: StoredCamera, right: StoredCamera, left_img: np.ndarray, right_img: np.ndarray) -> PairSums:
+    """The :class:`PairSums` of the pair's rectified images (from :func:`rectified_images`), once per process."""
+    key = _pair_key(left, right, "sums")
+    sums = MATCH_SUMS.get_or_compute(key, lambda: PairSums(left_img, right_img))
+    if sums.left_rect is not left_img or sums.right_rect is not right_img:  # the images were evicted and remade
+        sums = PairSums(left_img, right_img)
+        MATCH_SUMS.put(key, sums)
+    return sums
 
 
 def measure_observations(store: Store, observations: list[dict], sigma_px=None) -> PointMeasurement:

@@ -57,12 +57,15 @@ def test_cached_measurement_equals_a_fresh_one_and_follows_a_new_pose(karlsruhe_
     path = copy_db(karlsruhe_db, tmp_path / "k.sqlite")
     with Store(path) as store:
         fresh = _fresh(store)
-        hits = cache.RECTIFIED_PAIRS.hits
+        hits, camera_hits, sums_hits = cache.RECTIFIED_PAIRS.hits, cache.CAMERAS.hits, cache.MATCH_SUMS.hits
         cached = rays.measure_in_pair(store, PAIR, LEFT_PX)                     # images and rectification reused
         assert cache.RECTIFIED_PAIRS.hits == hits + 2
+        assert cache.CAMERAS.hits == camera_hits + 2 and cache.MATCH_SUMS.hits == sums_hits + 1
         assert np.array_equal(cached.X_enu, fresh.X_enu)
         _moved_right_camera(store, 0.10)
+        misses = cache.CAMERAS.misses
         after = rays.measure_in_pair(store, PAIR, LEFT_PX)
+        assert cache.CAMERAS.misses == misses + 1                               # the moved camera is read again
         assert np.linalg.norm(after.X_enu - fresh.X_enu) > 0.05                # a 10 cm longer baseline: farther
         assert np.allclose(after.X_enu, _fresh(store).X_enu, rtol=0, atol=1e-12)
 
