@@ -104,6 +104,11 @@ def serve(db_path, host, port, workers, threads, timeout, heavy_processes, heavy
         # gunicorn >= 25.1 opens a control socket at one path per user ($XDG_RUNTIME_DIR or ~/.gunicorn): two
         # servers of one user would take it from each other, and mri3d does not use it
         "control_socket_disable": True,
+        # Each worker listens on its own SO_REUSEPORT socket and the kernel spreads new connections over them.
+        # On one shared socket the workers race to accept, and kept-alive clients that connect together often
+        # all land in one worker: 8 wrk clients got 120-155 measurements/s that way against 353-369 split 4-4
+        # (bench/measure.py, 2 workers on 2 cores). The port check above still refuses a port in use.
+        "reuse_port": True,
     }
     import mri3d.api.app  # noqa: F401  imported once here: the forked workers only build their app (~50 ms)
 

@@ -125,6 +125,27 @@ def test_two_worker_processes_answer(server):
     assert server["proc"].pid not in seen
 
 
+def test_kept_alive_connections_opened_together_spread_over_both_workers(server):
+    """16 connections opened at once, each kept alive for 5 requests: both workers answer some of them. Each worker
+    listens on its own SO_REUSEPORT socket, so the kernel hashes each connection to one of the two: all 16 on one
+    worker has probability 2 / 2^16. (On one shared socket the workers race to accept, and about half of the runs
+    put all 8 connections of bench/measure.py's wrk clients on one worker.)"""
+    conns = [http.client.HTTPConnection("127.0.0.1", server["port"], timeout=DEADLINE_S) for _ in range(16)]
+    for conn in conns:
+        conn.connect()
+    owner = {}
+    for _ in range(5):
+        for k, conn in enumerate(conns):
+            conn.request("GET", "/api/v1/health")
+            response = conn.getresponse()
+            response.read()
+            assert response.status == 200
+            assert owner.setdefault(k, response.getheader("X-Mri3d-Worker")) == response.getheader("X-Mri3d-Worker")
+    for conn in conns:
+        conn.close()
+    assert len(set(owner.values())) == 2
+
+
 def test_every_request_has_an_access_log_line(server):
     marker = f"/api/v1/pairs/{10**9 + time.time_ns() % 10**9}"  # a path no other request has: an unknown pair
     for _ in range(3):
