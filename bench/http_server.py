@@ -217,6 +217,29 @@ def run_clients(server: Server, clients: int, duration_s: float, next_request) -
     return time.perf_counter() - t0, times, statuses
 
 
+def warm_up(server: Server, calls: list[tuple[str, str, bytes | None]], workers: int,
+            max_tries: int = 200) -> dict[str, int]:
+    """Send every distinct request target (each pair of ``calls``, by its body's ``pair_id``) until each of the
+    ``workers`` processes (``X-Mri3d-Worker``) has answered it once, on fresh connections (the kernel hands them
+    to the workers in turn), so that the timed runs after it find every worker's caches filled. Returns
+    {target: tries}; a target no worker combination reached in ``max_tries`` is reported, not fatal."""
+    firsts: dict[str, tuple[str, str, bytes | None]] = {}
+    for method, path, body in calls:
+        key = path + ("" if body is None else str(json.loads(body).get("pair_id", "")))
+        firsts.setdefault(key, (method, path, body))
+    tries: dict[str, int] = {}
+    for key, (method, path, body) in firsts.items():
+        seen: set[str] = set()
+        n = 0
+        while len(seen) < workers and n < max_tries:
+            conn = server.connect()
+            seen.add(request(conn, method, path, body)[2].get("X-Mri3d-Worker", ""))
+            conn.close()
+            n += 1
+        tries[key] = n
+    return tries
+
+
 def python_throughput(server: Server, calls: list[tuple[str, str, bytes | None]], clients: int,
                       duration_s: float) -> dict:
     """``clients`` threads, each with a kept-alive connection, cycling through ``calls`` for ``duration_s``."""

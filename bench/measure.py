@@ -59,6 +59,7 @@ from bench.http_server import (  # noqa: E402
     python_throughput,
     sequential,
     throughput,
+    warm_up,
 )
 
 MOTORCYCLE = ROOT / "fixtures" / "middlebury" / "motorcycle"
@@ -150,7 +151,8 @@ def http_section(work: Path, backend_name: str, workers: int, single: int, durat
         server = Server(db, images_dir, workers=workers, log=work / f"serve-{backend_name}.log")
         try:
             calls = measure_calls()
-            python_throughput(server, calls, 8, 3.0)  # warm-up: both workers decode and rectify every pair
+            warm_up(server, calls, workers)  # both workers decode and rectify every pair and make its sums
+            python_throughput(server, calls, 8, 2.0)  # and run every path once
             h_times, _ = sequential(server, [HEALTH] * single)
             m_times, m_status = [], []
             while len(m_times) < single:
