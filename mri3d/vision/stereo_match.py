@@ -367,13 +367,15 @@ class WeightedSums:
         t = T - float((self.M * T).sum())
         wt = self.W * t
         c = cv2.matchTemplate(self.region32[i0:i1 + 2 * hw, j0:j1 + 2 * hw], wt.astype(np.float32), cv2.TM_CCORR)
+        t2 = float((wt * t).sum())                                         # sum W (T - a)^2
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
             c -= self.b[i0:i1, j0:j1] * np.float32(wt.sum())                  # sum W (T - a)(P - b)
             c *= self.inv_q[i0:i1, j0:j1]
-            c *= np.float32(1.0 / math.sqrt(float((wt * t).sum()))) if (wt * t).sum() > 0 else np.float32(np.nan)
+            c *= np.float32(1.0 / math.sqrt(t2) if t2 > 0 else np.nan)
         ncc = c.astype(np.float64)
         ncc[~(np.abs(ncc) <= 1.0 + 1e-4)] = -1.0
-        return np.clip(ncc, -1.0, 1.0, out=ncc)
+        np.minimum(ncc, 1.0, out=ncc)
+        return np.maximum(ncc, -1.0, out=ncc)
 
 
 class PairSums:
@@ -713,7 +715,7 @@ SHIFT_DIRECTIONS = ((1, 0), (0, 1), (1, 1), (1, -1))
 
 
 def _shifted_window_disparity(left: np.ndarray, sums: WeightedSums, uc: int, vc: int, d_range: tuple[int, int],
-                              band_px: int, size: int, weights, min_score: float, max_ambiguity: float,
+                              band_px: int, size: int, w: np.ndarray, min_score: float, max_ambiguity: float,
                               min_texture: float) -> float | None:
     """Disparity (integer peak + parabola) of the ``size`` x ``size`` left window centred on (uc, vc), or None.
 
@@ -721,7 +723,7 @@ def _shifted_window_disparity(left: np.ndarray, sums: WeightedSums, uc: int, vc:
     too little texture, its peak is weak (< ``min_score``), on the edge of the search range or of the row
     band, or ambiguous (second peak / best > ``max_ambiguity``): only a window that determines its own
     disparity may speak against the match. ``sums``: the right image's sums for ``size`` windows, covering
-    every centre this window searches.
+    every centre this window searches; ``w``: the texture measure's weights (the mask squared, float32).
     """
     hw = size // 2
     hL, wL = left.shape[:2]
@@ -729,7 +731,6 @@ def _shifted_window_disparity(left: np.ndarray, sums: WeightedSums, uc: int, vc:
     if uc - hw < 0 or uc + hw > wL - 1 or vc - hw < 0 or vc + hw > hL - 1:
         return None
     template = _gray(left[vc - hw:vc + hw + 1, uc - hw:uc + hw + 1])
-    w = np.ones_like(template) if weights is None else weights.astype(np.float32) ** 2
     mean = float((w * template).sum() / w.sum())
     if math.sqrt(float((w * (template - mean) ** 2).sum() / w.sum())) < min_texture:
         return None
@@ -772,11 +773,16 @@ def _check_shifted_windows(left: np.ndarray, sums: WeightedSums, uv0: tuple[int,
     """
     u0, v0 = uv0
     weights = gaussian_mask(size, weight_ratio * size) if weight_ratio > 0 else None
+    w = np.ones((size, size), np.float32) if weights is None else weights.astype(np.float32) ** 2
     worst = 0.0
     for a, b in SHIFT_DIRECTIONS:
-        ends = [_shifted_window_disparity(left, sums, u0 + sign * shift * a, v0 + sign * shift * b, d_range, band_px,
-                                          size, weights, min_score, max_ambiguity, min_texture) for sign in (1, -1)]
-        if ends[0] is None or ends[1] is None:
+        ends = []
+        for sign in (1, -1):   # a line one of whose windows abstains is not tested: the other one is not needed
+            ends.append(_shifted_window_disparity(left, sums, u0 + sign * shift * a, v0 + sign * shift * b, d_range,
+                                                  band_px, size, w, min_score, max_ambiguity, min_texture))
+            if ends[-1] is None:
+                break
+        if None in ends:
             continue
         second = ends[0] + ends[1] - 2.0 * d_forward
         if abs(second) > max_px:
@@ -802,7 +808,8 @@ def _valid_ncc(ncc: np.ndarray) -> np.ndarray:
     """
     ncc = ncc.astype(np.float64)
     ncc[~(np.abs(ncc) <= 1.0 + 1e-4)] = -1.0
-    return np.clip(ncc, -1.0, 1.0)
+    np.minimum(ncc, 1.0, out=ncc)
+    return np.maximum(ncc, -1.0, out=ncc)
 
 
 def _quadratic_peak(f: np.ndarray, score: float) -> tuple[np.ndarray, float, float]:
