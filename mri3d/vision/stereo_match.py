@@ -31,7 +31,9 @@ Method
    non-occluded pixels of the Middlebury Motorcycle pair they cut the median
    disparity error of the accepted matches from 0.20 to 0.14 px and the share
    more than 1 px off from 11 % to 7 % (``weight_sigma_px=0`` gives the
-   plain, unweighted ``TM_CCOEFF_NORMED``).
+   plain, unweighted ``TM_CCOEFF_NORMED``). It is computed by :class:`WeightedSums` from separable
+   window sums and one plain correlation per template (the same values, to 2e-6), over the search
+   strips or, with a pair's :class:`PairSums`, over whole images made once.
 3. Search strip: right-image rows ``v +- band_px`` and the columns of the
    integer disparities in ``[min_disparity_px, max_disparity_px]`` (default:
    up to the left border), clipped to where the window fits.
