@@ -30,9 +30,9 @@ from apiflask import APIBlueprint, APIFlask
 from flask import current_app, request, send_file, url_for
 from marshmallow import RAISE
 
-from mri3d import catalog
-from mri3d.api import (audit_views, auth, heavy, measure_views, pose_views, problems, relocalize_views,
-                       terrain_views, web_views)
+from mri3d import catalog, geojson
+from mri3d.api import (audit_views, auth, geojson_out, heavy, measure_views, pose_views, problems,
+                       relocalize_views, terrain_views, web_views)
 from mri3d.api.context import close_store, discard_thread_store, get_store, stored_id
 from mri3d.api.proxy import TrustedProxyFix
 from mri3d.api.schemas import CrsQuery, Health, Image, ImagePage, Pair, PairPage, PairsQuery, Problem
@@ -73,12 +73,14 @@ geometric answer mri3d refuses; 503: storage unavailable; 500: unexpected
 bp = APIBlueprint("api", __name__, url_prefix="/api/v1", tag="mri3d")
 
 
-def listing(list_fn, query: dict) -> dict:
-    """One page of ``list_fn`` (a catalog listing) for the parsed query, with its ``next`` link."""
+def listing(list_fn, query: dict, kind: str):
+    """One page of ``list_fn`` (a catalog listing) for the parsed query, with its ``next`` link; a GeoJSON
+    FeatureCollection with ``format=geojson``."""
     q = catalog.PairQuery(near=query.get("near"), radius_m=query.get("radius_m"), bbox=query.get("bbox"),
                           drive=query.get("drive"), limit=query["limit"], offset=query["offset"])
     page = list_fn(get_store(), q)
-    return {**page, "next": next_page_url(page)}
+    page = {**page, "next": next_page_url(page)}
+    return geojson_out.respond(geojson.listing(page, kind)) if geojson_out.wants_geojson(query) else page
 
 
 def next_page_url(page: dict) -> str | None:
@@ -105,7 +107,7 @@ and a drive. A pair's position is its left camera's projection centre
 most `limit` items; `next` is the URL of the following page (null on the
 last). Unknown query parameters are refused (400) rather than ignored.""")
 def list_pairs(query):
-    return listing(catalog.list_pairs, query)
+    return listing(catalog.list_pairs, query, "pair")
 
 
 @bp.get("/pairs/<int:pair_id>")
@@ -141,7 +143,18 @@ what a map needs to draw the camera without one request per image: the pose's
 source (`direct`, `imported`, `resection`, `adjusted`), the yaw of the
 optical axis, the ENU position sigmas and the east/north covariance block.""")
 def list_images(query):
-    return listing(catalog.list_images, query)
+    return listing(catalog.list_images, query, "image")
+
+
+@bp.get("/drives/<drive>/track")
+@bp.doc(summary="A drive's track as GeoJSON", responses={404: "Unknown drive"}, description="""\
+An RFC 7946 Feature (`application/geo+json`): a LineString through the projection centre of each
+exposure's first camera (a pair's left image; an image of no pair, itself) in time order, positions
+[lon, lat, ellipsoidal height] (WGS 84 degrees, metres). `properties` hold the drive's name and id, the
+image and pair ids and times of the exposures in the same order and the horizontal geodesic length
+(`length_horizontal_m`). A drive of one exposure is a Point; of none, a null geometry.""")
+def drive_track(drive: str):
+    return geojson_out.respond(geojson.track(catalog.drive_track(get_store(), drive)))
 
 
 @bp.get("/images/<int:image_id>/file")
@@ -203,6 +216,8 @@ def create_app(test_config: dict | None = None) -> APIFlask:
     app.teardown_appcontext(close_store)
     problems.register(app)
     auth.register(app)  # bearer tokens before every request; the security scheme in the OpenAPI document
+    earlier = app.spec_callback  # APIFlask keeps one spec processor: chain the GeoJSON media types after the others
+    app.spec_processor(lambda spec: geojson_out.declare(earlier(spec) if earlier else spec))
     heavy.register(app, create_app)
     app.after_request(_after_request)
     if app.config["PROXY_HOPS"]:

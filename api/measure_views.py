@@ -5,7 +5,8 @@ from __future__ import annotations
 from apiflask import APIBlueprint
 from marshmallow import RAISE
 
-from mri3d.api import auth
+from mri3d import geojson
+from mri3d.api import auth, geojson_out
 from mri3d.api.context import get_store
 from mri3d.api.heavy import heavy
 from mri3d.api.measure_schemas import (
@@ -25,6 +26,7 @@ from mri3d.api.measure_schemas import (
     ResectionRequest,
     ResectionResult,
 )
+from mri3d.api.schemas import FormatQuery
 from mri3d.measure import accuracy, rays
 from mri3d.quality import resection
 
@@ -53,8 +55,10 @@ model). The answer carries the covariance from image noise and pose
 uncertainty, the residuals, the y-parallax, the intersection angle and the
 ranges. A weak or ambiguous match, nearly parallel rays or a point behind a
 camera are refused (422) with the reason.""")
-def measure_point(body):
-    return rays.point_json(point_from(body), body.get("crs"))
+@bp.input(FormatQuery, location="query", arg_name="query", unknown=RAISE)
+def measure_point(body, query):
+    answer = rays.point_json(point_from(body), body.get("crs"))
+    return geojson_out.respond(geojson.measured_point(answer)) if geojson_out.wants_geojson(query) else answer
 
 
 @bp.post("/points")
@@ -62,8 +66,10 @@ def measure_point(body):
     {"image_id": 1, "px": EXAMPLE_LEFT_PX}, {"image_id": 2, "px": [395.3, 270.0]}]})
 @bp.output(PointResult)
 @bp.doc(summary="n-ray intersection of one point in any stored images", responses=MEASURED)
-def measure_points(body):
-    return rays.point_json(point_from(body), body.get("crs"))
+@bp.input(FormatQuery, location="query", arg_name="query", unknown=RAISE)
+def measure_points(body, query):
+    answer = rays.point_json(point_from(body), body.get("crs"))
+    return geojson_out.respond(geojson.measured_point(answer)) if geojson_out.wants_geojson(query) else answer
 
 
 @bp.post("/distance")
@@ -74,9 +80,11 @@ def measure_points(body):
 The sigma takes the correlation of shared poses into account: two points of
 one pair share its pose error, which mostly cancels in a short distance
 (`sigma_distance_if_uncorrelated_m` shows what ignoring it would say).""")
-def measure_distance(body):
+@bp.input(FormatQuery, location="query", arg_name="query", unknown=RAISE)
+def measure_distance(body, query):
     a, b = point_from(body["a"]), point_from(body["b"])
-    return {"a": rays.point_json(a), "b": rays.point_json(b), **rays.distance(a, b)}
+    answer = {"a": rays.point_json(a), "b": rays.point_json(b), **rays.distance(a, b)}
+    return geojson_out.respond(geojson.measured_distance(answer)) if geojson_out.wants_geojson(query) else answer
 
 
 @bp.post("/polygon")
@@ -85,9 +93,13 @@ def measure_distance(body):
 @bp.output(PolygonResult)
 @bp.doc(summary="Perimeter and area of a polygon, or length of a polyline, with sigmas",
         responses={**MEASURED, 422: MEASURED[422] + "; a closed polygon of fewer than three points"})
-def measure_polygon(body):
+@bp.input(FormatQuery, location="query", arg_name="query", unknown=RAISE)
+def measure_polygon(body, query):
     points = [point_from(spec) for spec in body["points"]]
-    return {"points": [rays.point_json(p) for p in points], **rays.polygon(points, body["closed"])}
+    answer = {"points": [rays.point_json(p) for p in points], **rays.polygon(points, body["closed"])}
+    if geojson_out.wants_geojson(query):
+        return geojson_out.respond(geojson.measured_polygon(answer, body["closed"]))
+    return answer
 
 
 accuracy_bp = APIBlueprint("accuracy", __name__, url_prefix="/api/v1", tag="accuracy")

@@ -11,12 +11,14 @@ import json
 
 from apiflask import APIBlueprint, Schema, fields
 from apiflask.validators import Range
-from marshmallow import ValidationError
+from marshmallow import RAISE, ValidationError
 
+from mri3d import geojson
+from mri3d.api import geojson_out
 from mri3d.api.context import get_store
 from mri3d.api.heavy import heavy
 from mri3d.api.measure_schemas import dist_field, matrix3x3
-from mri3d.api.schemas import MAX_RADIUS_M, JsonFloat
+from mri3d.api.schemas import MAX_RADIUS_M, FormatQuery, JsonFloat
 
 bp = APIBlueprint("relocalize", __name__, url_prefix="/api/v1", tag="relocalize")
 MAX_PART_BYTES = 100_000
@@ -99,8 +101,15 @@ an image: 415.""", responses={
     413: "Upload too large, or an image of more than 60 megapixels",
     415: "Not an image",
     422: "Refused: too little evidence, look-alike places, or a camera the photo contradicts"})
+@bp.input(FormatQuery, location="query", arg_name="query", unknown=RAISE)
+def relocalize_photo(form, query):
+    answer = relocalize_in_pool(form)
+    return geojson_out.respond(geojson.measured_point(answer)) if geojson_out.wants_geojson(query) else answer
+
+
 @heavy
-def relocalize_photo(form):
+def relocalize_in_pool(form):
+    """The relocalisation itself, in the worker's heavy pool (JSON-able answer)."""
     from mri3d.relocalize.query import relocalize
 
     photo = form["photo"]

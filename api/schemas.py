@@ -13,7 +13,7 @@ from __future__ import annotations
 import re
 
 from apiflask import Schema, fields
-from apiflask.validators import Length, Range
+from apiflask.validators import Length, OneOf, Range
 from marshmallow import ValidationError
 
 MAX_ID = 2**63 - 1          # SQLite's INTEGER: larger ids name nothing
@@ -106,6 +106,15 @@ class CommaFloats(fields.String):
 # ---- requests -------------------------------------------------------------------------
 
 
+FORMAT_FIELD_DESCRIPTION = ("`json` (default) or `geojson`: the same answer as an RFC 7946 GeoJSON "
+                            "(`application/geo+json`; [lon, lat, ellipsoidal height] positions, no `crs` member).")
+
+
+class FormatQuery(Schema):
+    format = fields.String(load_default="json", validate=OneOf(["json", "geojson"]), metadata={
+        "description": FORMAT_FIELD_DESCRIPTION, "example": "json"})
+
+
 class PairsQuery(Schema):
     near = CommaFloats(("LAT", "LON"), "LAT,LON", metadata={
         "description": "Centre of a circular search, `LAT,LON` in decimal degrees (WGS 84; latitude first). "
@@ -124,6 +133,10 @@ class PairsQuery(Schema):
                            metadata={"description": "Page size, 1 to 1000.", "example": 100})
     offset = fields.Integer(load_default=0, validate=Range(0, MAX_ID, error="must not be negative"), metadata={
         "description": "Items to skip, >= 0. Follow `next` rather than computing it.", "example": 0})
+    format = fields.String(load_default="json", validate=OneOf(["json", "geojson"]), metadata={
+        "description": FORMAT_FIELD_DESCRIPTION + " A page is a FeatureCollection of camera positions with "
+                       "OGC API Features' `numberMatched`, `numberReturned` and `links` (`next`).",
+        "example": "json"})
 
 
 class CrsQuery(Schema):
@@ -278,6 +291,8 @@ class PairSummary(Schema):
                                                       "example": 49.0113716292})
     lon_deg = fields.Float(allow_none=True, metadata={"description": "Left camera longitude, degrees (WGS 84).",
                                                       "example": 8.3642036401})
+    h_m = fields.Float(allow_none=True, metadata={"description": "Left camera height, metres above the WGS 84 "
+                                                  "ellipsoid.", "example": 163.98})
     distance_m = fields.Float(metadata={"description": "Geodesic distance from `near`, metres; "
                                                        "only with `near`."})
 
@@ -291,6 +306,7 @@ class ImageSummary(Schema):
                                                                 "time origin.", "example": 0.554795776})
     lat_deg = fields.Float(metadata={"description": "Camera latitude, degrees (WGS 84)."})
     lon_deg = fields.Float(metadata={"description": "Camera longitude, degrees (WGS 84)."})
+    h_m = fields.Float(metadata={"description": "Camera height, metres above the WGS 84 ellipsoid."})
     distance_m = fields.Float(metadata={"description": "Geodesic distance from `near`, metres; only with `near`."})
     drive = fields.String(metadata={"description": "The drive's name.", "example": "2010_03_09_drive_0023"})
     pose_source = fields.String(metadata={
@@ -353,3 +369,33 @@ class Problem(Schema):
     code = fields.String(metadata={"description": "Refused poses: a short reason key "
                                                   "(`outside_trajectory`, `trajectory_gap`, `poor_fix`, ...).",
                                    "example": "trajectory_gap"})
+
+
+# ---- GeoJSON (RFC 7946) answers, as JSON Schema for the OpenAPI document -------------------------
+
+_POSITION = {"type": "array", "minItems": 2, "maxItems": 3, "items": {"type": "number"},
+             "description": "[longitude, latitude] or [longitude, latitude, height]: WGS 84 degrees, height in "
+                            "metres above the ellipsoid."}
+
+
+def _geometry(kind: str, coordinates: dict) -> dict:
+    return {"type": "object", "required": ["type", "coordinates"], "properties": {
+        "type": {"type": "string", "enum": [kind]}, "coordinates": coordinates}}
+
+
+GEOJSON_GEOMETRY = {"oneOf": [
+    _geometry("Point", _POSITION),
+    _geometry("LineString", {"type": "array", "minItems": 2, "items": _POSITION}),
+    _geometry("Polygon", {"type": "array", "minItems": 1, "items": {"type": "array", "minItems": 4,
+                                                                     "items": _POSITION}})]}
+GEOJSON_FEATURE = {"type": "object", "required": ["type", "geometry", "properties"], "properties": {
+    "type": {"type": "string", "enum": ["Feature"]},
+    "id": {"type": ["integer", "string"]},
+    "geometry": {"oneOf": [*GEOJSON_GEOMETRY["oneOf"], {"type": "null"}]},
+    "properties": {"type": ["object", "null"], "additionalProperties": True}}}
+GEOJSON_FEATURE_COLLECTION = {"type": "object", "required": ["type", "features"], "properties": {
+    "type": {"type": "string", "enum": ["FeatureCollection"]},
+    "features": {"type": "array", "items": GEOJSON_FEATURE},
+    "numberMatched": {"type": "integer"}, "numberReturned": {"type": "integer"},
+    "links": {"type": "array", "items": {"type": "object", "properties": {
+        "rel": {"type": "string"}, "type": {"type": "string"}, "href": {"type": "string"}}}}}}

@@ -281,13 +281,15 @@ def _spatial_query(conn, select: str, geom_of: str, drive_column: str, drive_id,
 
 
 def pair_ids(conn, drive_id=None, bbox=None) -> list[dict]:
-    select = ("SELECT pair.id, pair.t_s, pair.drive_id, pair.frame, image.lat_deg, image.lon_deg FROM pair "
+    select = ("SELECT pair.id, pair.t_s, pair.drive_id, pair.frame, pair.left_image_id, image.lat_deg, image.lon_deg, "
+              "image.h_m FROM pair "
               "JOIN image ON image.id = pair.left_image_id")
     return _spatial_query(conn, select, "image.geom", "pair.drive_id", drive_id, bbox, "pair.id")
 
 
 def image_ids(conn, drive_id=None, bbox=None) -> list[dict]:
-    select = ("SELECT image.id, image.drive_id, image.t_s, image.lat_deg, image.lon_deg, camera.name AS camera, "
+    select = ("SELECT image.id, image.drive_id, image.t_s, image.lat_deg, image.lon_deg, image.h_m, "
+              "camera.name AS camera, "
               "COALESCE(pl.id, pr.id) AS pair_id FROM image JOIN camera ON camera.id = image.camera_id "
               "LEFT JOIN pair pl ON pl.left_image_id = image.id LEFT JOIN pair pr ON pr.right_image_id = image.id")
     return _spatial_query(conn, select, "image.geom", "image.drive_id", drive_id, bbox, "image.id")

@@ -290,17 +290,19 @@ def _spatial_query(db: Database, select: str, image_column: str, drive_column: s
 
 def pair_ids(db: Database, drive_id: int | None = None,
              bbox: tuple[float, float, float, float] | None = None) -> list[dict]:
-    """Pairs (id, t_s, frame, left image lat/lon) in id order, filtered by drive and a
+    """Pairs (id, t_s, frame, left image lat/lon/h) in id order, filtered by drive and a
     (min_lat, min_lon, max_lat, max_lon) box searched through the R*Tree."""
-    select = ("SELECT pair.id, pair.t_s, pair.drive_id, pair.frame, image.lat_deg, image.lon_deg FROM pair "
+    select = ("SELECT pair.id, pair.t_s, pair.drive_id, pair.frame, pair.left_image_id, image.lat_deg, image.lon_deg, "
+              "image.h_m FROM pair "
               "JOIN image ON image.id = pair.left_image_id")
     return _spatial_query(db, select, "pair.left_image_id", "pair.drive_id", drive_id, bbox, "pair.id")
 
 
 def image_ids(db: Database, drive_id: int | None = None,
               bbox: tuple[float, float, float, float] | None = None) -> list[dict]:
-    """Images (id, camera name, pair id if any, t_s, lat/lon) in id order, filtered like :func:`pair_ids`."""
-    select = ("SELECT image.id, image.drive_id, image.t_s, image.lat_deg, image.lon_deg, camera.name AS camera, "
+    """Images (id, camera name, pair id if any, t_s, lat/lon/h) in id order, filtered like :func:`pair_ids`."""
+    select = ("SELECT image.id, image.drive_id, image.t_s, image.lat_deg, image.lon_deg, image.h_m, "
+              "camera.name AS camera, "
               "COALESCE(pl.id, pr.id) AS pair_id FROM image JOIN camera ON camera.id = image.camera_id "
               "LEFT JOIN pair pl ON pl.left_image_id = image.id LEFT JOIN pair pr ON pr.right_image_id = image.id")
     return _spatial_query(db, select, "image.id", "image.drive_id", drive_id, bbox, "image.id")

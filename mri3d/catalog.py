@@ -218,7 +218,26 @@ def list_pairs(store: Store, q: PairQuery) -> dict:
     In id order, or nearest first when ``near`` is given.
     """
     rows = _spatial_rows(store, q, store.pair_ids)
-    return _page(rows, q, ("id", "drive_id", "frame", "t_s", "lat_deg", "lon_deg", "distance_m"))
+    return _page(rows, q, ("id", "drive_id", "frame", "t_s", "lat_deg", "lon_deg", "h_m", "distance_m"))
+
+
+def drive_track(store: Store, drive: str) -> dict:
+    """A drive's track: the projection centre of each exposure's first camera (a pair's left image; an image of
+    no pair, itself) in time order, with ids and times, and the track's horizontal geodesic length (m)."""
+    found = store.find_drive(drive)
+    if found is None:
+        raise NotFoundError(f"no drive {drive!r}", "drive")
+    lefts = {r["left_image_id"]: r["id"] for r in store.pair_ids(found["id"])}
+    rows = [r for r in store.image_ids(found["id"]) if r["id"] in lefts or r["pair_id"] is None]
+    rows.sort(key=lambda r: (r["t_s"], r["id"]))
+    points = [{"image_id": r["id"], "pair_id": lefts.get(r["id"]), "time_since_origin_s": r["t_s"],
+               "lat_deg": r["lat_deg"], "lon_deg": r["lon_deg"], "h_m": r["h_m"]} for r in rows]
+    length = 0.0
+    if len(points) >= 2:
+        lon = np.array([p["lon_deg"] for p in points])
+        lat = np.array([p["lat_deg"] for p in points])
+        length = float(np.sum(_GEOD.inv(lon[:-1], lat[:-1], lon[1:], lat[1:])[2]))
+    return {"drive": found["name"], "drive_id": found["id"], "points": points, "length_horizontal_m": length}
 
 
 def list_images(store: Store, q: PairQuery) -> dict:
@@ -230,7 +249,7 @@ def list_images(store: Store, q: PairQuery) -> dict:
     current pose as :func:`image_json` gives it.
     """
     rows = _spatial_rows(store, q, store.image_ids)
-    page = _page(rows, q, ("id", "drive_id", "camera", "pair_id", "t_s", "lat_deg", "lon_deg", "distance_m"))
+    page = _page(rows, q, ("id", "drive_id", "camera", "pair_id", "t_s", "lat_deg", "lon_deg", "h_m", "distance_m"))
     for item, row in zip(page["items"], store.get_images([item["id"] for item in page["items"]]), strict=True):
         R_enu_from_cam = np.array(row["T_enu_from_cam"], float)[:3, :3]
         cov = np.array(row["pose_covariance"], float)

@@ -113,18 +113,23 @@ def listing_options(fn):
         click.option("--limit", default=20, show_default=True),
         click.option("--offset", default=0, show_default=True),
         click.option("--json", "as_json", is_flag=True),
+        click.option("--geojson", "as_geojson", is_flag=True,
+                     help="Print the page as an RFC 7946 FeatureCollection (what GET ...?format=geojson gives)."),
     ]):
         fn = option(fn)
     return db_option(fn)
 
 
-def _listing(kind: str, db_path, near, radius_m, bbox, drive, limit, offset, as_json):
-    from mri3d import catalog
+def _listing(kind: str, db_path, near, radius_m, bbox, drive, limit, offset, as_json, as_geojson):
+    from mri3d import catalog, geojson
 
     q = catalog.PairQuery(near=parse_floats(near, 2, "near"), radius_m=radius_m,
                           bbox=parse_floats(bbox, 4, "bbox"), drive=drive, limit=limit, offset=offset)
     with open_store(db_path) as store:
         result = (catalog.list_pairs if kind == "pair" else catalog.list_images)(store, q)
+    if as_geojson:
+        echo_json(geojson.listing({**result, "next": None}, kind))
+        return
     if as_json:
         echo_json(result)
         return

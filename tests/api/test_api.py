@@ -92,7 +92,7 @@ def test_lists_all_ten_pairs(client):
     assert page["total"] == N_PAIRS
     assert [item["id"] for item in page["items"]] == list(range(1, N_PAIRS + 1))
     assert (page["limit"], page["offset"], page["next"]) == (100, 0, None)
-    assert set(page["items"][0]) == {"id", "drive_id", "frame", "time_since_origin_s", "lat_deg", "lon_deg"}
+    assert set(page["items"][0]) == {"id", "drive_id", "frame", "time_since_origin_s", "lat_deg", "lon_deg", "h_m"}
 
 
 def test_listing_is_the_catalog_dict_plus_next(client, store):
@@ -337,7 +337,7 @@ def test_openapi_refs_resolve_and_errors_are_problem_json(spec):
 def test_openapi_documents_units_frames_and_pixels(spec):
     pairs = spec["paths"]["/api/v1/pairs"]["get"]
     params = {p["name"]: p for p in pairs["parameters"]}
-    assert set(params) == {"near", "radius_m", "bbox", "drive", "limit", "offset"}
+    assert set(params) == {"near", "radius_m", "bbox", "drive", "limit", "offset", "format"}
     for p in params.values():
         assert p["description"] and "example" in p["schema"]
     assert "degrees" in params["near"]["description"] and "metres" in params["radius_m"]["description"]

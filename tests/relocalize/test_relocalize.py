@@ -195,6 +195,14 @@ def test_relocalise_over_http_and_cli(synthetic, tmp_path):
                     content_type="multipart/form-data")
     assert r.status_code == 200, r.get_json()
     assert np.linalg.norm(np.array(r.get_json()["position"]["enu_m"]) - T_true[:3, 3]) < 0.05
+    gj = client.post("/api/v1/relocalize?format=geojson", data={"photo": (io.BytesIO(png), "q.png"),
+                                                                "camera": camera}, content_type="multipart/form-data")
+    assert gj.status_code == 200 and gj.headers["Content-Type"] == "application/geo+json"
+    feature, answer = json.loads(gj.data), r.get_json()
+    assert feature["type"] == "Feature" and feature["geometry"]["type"] == "Point"
+    assert feature["geometry"]["coordinates"] == [answer["position"][k] for k in ("lon_deg", "lat_deg", "h_m")]
+    assert feature["properties"]["covariance"] == answer["covariance"]
+    assert feature["properties"]["position_enu_m"] == answer["position"]["enu_m"]
     bad = client.post("/api/v1/relocalize", data={"photo": (io.BytesIO(b"not an image"), "q.png")},
                       content_type="multipart/form-data")
     assert bad.status_code == 415 and bad.headers["Content-Type"] == "application/problem+json"
