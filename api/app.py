@@ -35,7 +35,9 @@ from mri3d.api import (audit_views, auth, geojson_out, heavy, measure_views, pos
                        relocalize_views, terrain_views, web_views)
 from mri3d.api.context import close_store, discard_thread_store, get_store, stored_id
 from mri3d.api.proxy import TrustedProxyFix
-from mri3d.api.schemas import CrsQuery, Health, Image, ImagePage, Pair, PairPage, PairsQuery, Problem
+from mri3d.api.schemas import CrsQuery, Health, Image, ImagePage, ImagesQuery, Pair, PairPage, PairsQuery, Problem
+from mri3d.errors import InputError
+from mri3d.measure import visibility
 from mri3d.errors import StorageError
 
 IMMUTABLE_MAX_AGE_S = 365 * 24 * 3600
@@ -133,7 +135,7 @@ def get_image(image_id: int, query):
 
 
 @bp.get("/images")
-@bp.input(PairsQuery, location="query", arg_name="query", unknown=RAISE)
+@bp.input(ImagesQuery, location="query", arg_name="query", unknown=RAISE)
 @bp.output(ImagePage)
 @bp.doc(summary="List stored images", responses={404: "Unknown drive"}, description="""\
 Every stored image (of a pair or not), filtered and paginated exactly like
@@ -141,9 +143,26 @@ Every stored image (of a pair or not), filtered and paginated exactly like
 drive. The position is the camera's projection centre. Each item also has
 what a map needs to draw the camera without one request per image: the pose's
 source (`direct`, `imported`, `resection`, `adjusted`), the yaw of the
-optical axis, the ENU position sigmas and the east/north covariance block.""")
+optical axis, the ENU position sigmas and the east/north covariance block.
+
+With `sees=LAT,LON,H`: only the images whose camera sees that point (in front, within `max_range_m`,
+inside the image; occlusion is not known), each with the point's raw pixel `px`, `range_m`, `depth_m`,
+and `predicted`, the precision a measurement in its pair would have there (the intersection of the
+exact projections with 0.5 px of image noise and the pair's pose covariance: `sigma_enu_m`,
+`sigma_image_only_enu_m`, `sigma_3d_m`, `dop`, `intersection_angle_deg`; null when the pair's other
+camera does not see the point). Best first: by `predicted.sigma_3d_m`, then by range.""")
 def list_images(query):
-    return listing(catalog.list_images, query, "image")
+    if query.get("sees") is None:
+        if query.get("max_range_m") is not None:
+            raise InputError("goes with sees", "max_range_m")
+        return listing(catalog.list_images, query, "image")
+    if query.get("near") is not None or query.get("bbox") is not None:
+        raise InputError("sees cannot be combined with near or bbox (max_range_m bounds the search)", "sees")
+    lat, lon, h = query["sees"]
+    page = visibility.images_seeing(get_store(), lat, lon, h, query.get("max_range_m") or visibility.DEFAULT_RANGE_M,
+                                    query.get("drive"), query["limit"], query["offset"])
+    page = {**page, "next": next_page_url(page)}
+    return geojson_out.respond(geojson.listing(page, "image")) if geojson_out.wants_geojson(query) else page
 
 
 @bp.get("/drives/<drive>/track")

@@ -21,6 +21,7 @@ MAX_RADIUS_M = 100_000.0
 # decimal degrees as the query parameters take them: a latitude in [-90, 90], a longitude in [-180, 180]
 LAT = r"[+-]?(?:90(?:\.0*)?|[1-8]?[0-9](?:\.[0-9]*)?)"
 LON = r"[+-]?(?:180(?:\.0*)?|(?:1[0-7][0-9]|[1-9]?[0-9])(?:\.[0-9]*)?)"
+H = r"[+-]?(?:[0-9]{1,6}(?:\.[0-9]*)?|\.[0-9]+)"   # a height in metres, |h| < 1e6 (the service refuses > 100 km)
 
 # ---- rules the marshmallow fields cannot state: {component name: JSON Schema keywords} ------------------
 
@@ -91,15 +92,15 @@ class CommaFloats(fields.String):
 
     def __init__(self, parts: tuple[str, ...], shape: str, metadata: dict, **kwargs):
         self.shape = shape
-        self.pattern = "^" + ",".join({"LAT": LAT, "LON": LON}[p] for p in parts) + "$"
+        self.pattern = "^" + ",".join({"LAT": LAT, "LON": LON, "H": H}[p] for p in parts) + "$"
         self.n = len(parts)
         super().__init__(metadata={**metadata, "pattern": self.pattern}, **kwargs)
 
     def _deserialize(self, value, attr, data, **kwargs):
         text = super()._deserialize(value, attr, data, **kwargs)
         if not re.fullmatch(self.pattern, text):
-            raise ValidationError(f"must be {self.n} comma-separated decimal degrees {self.shape} "
-                                  "(latitudes in [-90, 90], longitudes in [-180, 180])")
+            raise ValidationError(f"must be {self.n} comma-separated numbers {self.shape} "
+                                  "(latitudes in [-90, 90], longitudes in [-180, 180] degrees, heights in metres)")
         return tuple(float(p) for p in text.split(","))
 
 
@@ -137,6 +138,20 @@ class PairsQuery(Schema):
         "description": FORMAT_FIELD_DESCRIPTION + " A page is a FeatureCollection of camera positions with "
                        "OGC API Features' `numberMatched`, `numberReturned` and `links` (`next`).",
         "example": "json"})
+
+
+class ImagesQuery(PairsQuery):
+    sees = CommaFloats(("LAT", "LON", "H"), "LAT,LON,H", metadata={
+        "description": "Only the images whose camera sees this point, `LAT,LON,H` (WGS 84 degrees, height in "
+                       "metres above the ellipsoid): in front of the camera, within `max_range_m`, projecting "
+                       "inside the image (occlusion is not known). Each item gets `px` (the raw pixel), "
+                       "`range_m`, `depth_m`, `pair_sees` and `predicted` (what a measurement in its pair would "
+                       "report: `sigma_enu_m`, `sigma_image_only_enu_m`, `dop`, `intersection_angle_deg`), best "
+                       "first. Not with `near` or `bbox`.",
+        "example": "49.0113937,8.3643073,162.76"})
+    max_range_m = fields.Float(allow_nan=False, validate=Range(0, 10_000.0, min_inclusive=False), metadata={
+        "description": "With `sees`: the largest camera-to-point distance, metres, in (0, 10000]; default 100.",
+        "example": 100.0, "exclusiveMinimum": 0})
 
 
 class CrsQuery(Schema):
@@ -323,6 +338,16 @@ class ImageSummary(Schema):
         "description": "Horizontal position covariance [[ee, en], [ne, nn]], square metres: the east/north "
                        "block of the 6x6 ENU pose covariance (a map's error ellipse).",
         "example": [[0.0025, 0.0], [0.0, 0.0025]]})
+    px = fields.List(fields.Float(), metadata={"description": "With `sees`: the point's pixel (u, v) in this image "
+                                                              "as stored (lens distortion applied), pixels."})
+    range_m = fields.Float(metadata={"description": "With `sees`: camera-to-point distance, metres."})
+    depth_m = fields.Float(metadata={"description": "With `sees`: the point's depth along the optical axis, metres."})
+    pair_sees = fields.Boolean(metadata={"description": "With `sees`: the pair's other camera sees the point too."})
+    predicted = fields.Dict(allow_none=True, metadata={
+        "description": "With `sees`: what a measurement of the point in this image's pair would report "
+                       "(`sigma_px` assumed, `sigma_enu_m`, `sigma_image_only_enu_m`, `sigma_3d_m`, `dop`, "
+                       "`intersection_angle_deg`, `image_ids`; `refused` with the reason for rays too close to "
+                       "parallel); null when the pair cannot measure it."})
 
 
 class Page(Schema):

@@ -120,13 +120,24 @@ def listing_options(fn):
     return db_option(fn)
 
 
-def _listing(kind: str, db_path, near, radius_m, bbox, drive, limit, offset, as_json, as_geojson):
+def _listing(kind: str, db_path, near, radius_m, bbox, drive, limit, offset, as_json, as_geojson, sees=None,
+             max_range_m=None):
     from mri3d import catalog, geojson
+    from mri3d.measure import visibility
 
+    if sees is None and max_range_m is not None:
+        raise InputError("goes with --sees", "max_range_m")
+    if sees is not None and (near or bbox):
+        raise InputError("cannot be combined with --near or --bbox (--max-range-m bounds the search)", "sees")
     q = catalog.PairQuery(near=parse_floats(near, 2, "near"), radius_m=radius_m,
                           bbox=parse_floats(bbox, 4, "bbox"), drive=drive, limit=limit, offset=offset)
     with open_store(db_path) as store:
-        result = (catalog.list_pairs if kind == "pair" else catalog.list_images)(store, q)
+        if sees is not None:
+            lat, lon, h = parse_floats(sees, 3, "sees")
+            result = visibility.images_seeing(store, lat, lon, h, max_range_m or visibility.DEFAULT_RANGE_M, drive,
+                                              limit, offset)
+        else:
+            result = (catalog.list_pairs if kind == "pair" else catalog.list_images)(store, q)
     if as_geojson:
         echo_json(geojson.listing({**result, "next": None}, kind))
         return
@@ -138,6 +149,11 @@ def _listing(kind: str, db_path, near, radius_m, bbox, drive, limit, offset, as_
     for item in result["items"]:
         label = f"frame {item['frame']}" if kind == "pair" else f"{item['camera']:>6} of pair {item['pair_id']}"
         extra = f"  {item['distance_m']:8.2f} m away" if "distance_m" in item else ""
+        if "px" in item:
+            p = item["predicted"]
+            extra = (f"  px ({item['px'][0]:.1f}, {item['px'][1]:.1f})  {item['range_m']:.1f} m  "
+                     + (f"pair measures it to {p['sigma_3d_m']:.3f} m (1 sigma, 3D)" if p and "sigma_3d_m" in p
+                        else "its pair cannot measure it"))
         click.echo(f"  {kind} {item['id']:>6}  {label}  t={item['time_since_origin_s']:.6f} s  "
                    f"lat {item['lat_deg']:.8f}  lon {item['lon_deg']:.8f}{extra}")
 
@@ -152,9 +168,13 @@ def pairs(**kwargs):
 
 @main.command("images")
 @listing_options
+@click.option("--sees", help="LAT,LON,H: only the images whose camera sees this point (WGS 84 degrees, "
+                             "ellipsoidal metres), with its pixel and the pair's predicted precision, best first.")
+@click.option("--max-range-m", type=float, help="With --sees: largest camera-to-point distance, metres "
+                                                "(default 100).")
 @reports_errors
 def images(**kwargs):
-    """List stored images, of pairs or not, like `pairs`."""
+    """List stored images, of pairs or not, like `pairs`; with --sees, those that see a point."""
     _listing("image", **kwargs)
 
 
