@@ -20,6 +20,7 @@ OPERATIONS = {
     ("/api/v1/measure/points", "post"): GEOJSON_FEATURE,
     ("/api/v1/measure/distance", "post"): GEOJSON_FEATURE,
     ("/api/v1/measure/polygon", "post"): GEOJSON_FEATURE,
+    ("/api/v1/measure/monoplot", "post"): GEOJSON_FEATURE,
     ("/api/v1/relocalize", "post"): GEOJSON_FEATURE,
 }
 """(path, method) -> the JSON Schema of its GeoJSON answer."""

@@ -113,6 +113,23 @@ class PolygonRequest(Schema):
     closed = JsonBoolean(load_default=True, metadata={"description": "A polygon (true) or a polyline (false)."})
 
 
+class MonoplotRequest(Schema):
+    image_id = _stored_id("The stored image (any camera: a pair's left or right, or a single photo).", required=True)
+    px = Pixel("The point in that image as stored (raw: lens distortion is removed with the camera's model), "
+               "pixels.", required=True)
+    terrain_map_id = _stored_id("The terrain map whose elevation grid is the DSM (`GET /terrain/maps`; built "
+                                "with `mri3d terrain build --grid`); default: the newest map of the image's drive "
+                                "that has one.")
+    sigma_px = JsonFloat(allow_nan=False, **SIGMA_PX, metadata={
+        "description": "1-sigma of the pixel, pixels (default 0.5).", "example": 0.5})
+    sigma_dsm_m = JsonFloat(allow_nan=False, validate=Range(min=0, max=1000, min_inclusive=False), metadata={
+        "description": "The DSM's own 1-sigma height error, metres (default 0.10): a GeoTIFF does not carry it.",
+        "example": 0.1, "exclusiveMinimum": 0})
+    max_range_m = JsonFloat(allow_nan=False, validate=Range(min=0, max=10_000, min_inclusive=False), metadata={
+        "description": "How far along the ray to look for the surface, metres (default 200).", "example": 200.0,
+        "exclusiveMinimum": 0})
+
+
 class MeasuredPosition(Schema):
     lat_deg = JsonFloat()
     lon_deg = JsonFloat()
@@ -323,3 +340,30 @@ class ResectionResult(Schema):
                        "(with the sum of the two poses' 6x6 covariances; null when not positive definite), "
                        "chi2_bound (16.81: 6 dof, 99 %), per_axis (|d| / sigma of the current pose)} and "
                        "beyond_sigma (chi2 > chi2_bound: apply is refused without force)."})
+
+
+class DsmUsed(Schema):
+    source = fields.String(metadata={"description": "Which DSM: the terrain map's id and drive."})
+    heights = fields.String(metadata={"description": "`enu` (the project frame's up, mri3d's terrain grids) or "
+                                                     "`ellipsoidal`."})
+    cell_m = JsonFloat(metadata={"description": "The DSM's cell size, metres."})
+    sigma_m = JsonFloat(metadata={"description": "The DSM height sigma used, metres."})
+
+
+class MonoplotResult(Schema):
+    position = fields.Nested(MeasuredPosition)
+    covariance_enu_m2 = fields.List(fields.List(JsonFloat()), metadata={
+        "description": "3x3 covariance in ENU (m^2): pose, pixel and DSM height errors."})
+    covariance_ecef_m2 = fields.List(fields.List(JsonFloat()))
+    sigma_enu_m = fields.List(JsonFloat())
+    sigma_pose_only_enu_m = fields.List(JsonFloat())
+    sigma_pixel_only_enu_m = fields.List(JsonFloat())
+    sigma_dsm_only_enu_m = fields.List(JsonFloat())
+    range_m = JsonFloat(metadata={"description": "Camera to point, metres."})
+    incidence_deg = JsonFloat(metadata={"description": "Angle between the ray and the surface normal, degrees "
+                                                       "(90: grazing; refused within 1 degree of it)."})
+    slope_deg = JsonFloat(metadata={"description": "The surface's slope at the point, degrees."})
+    image_id = fields.Integer()
+    px = fields.List(JsonFloat())
+    sigma_px = JsonFloat()
+    dsm = fields.Nested(DsmUsed)

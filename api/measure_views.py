@@ -18,6 +18,8 @@ from mri3d.api.measure_schemas import (
     AccuracyResult,
     DistanceRequest,
     DistanceResult,
+    MonoplotRequest,
+    MonoplotResult,
     PointRequest,
     PointResult,
     PointsRequest,
@@ -29,6 +31,7 @@ from mri3d.api.measure_schemas import (
 from mri3d.api.schemas import FormatQuery
 from mri3d.measure import accuracy, rays
 from mri3d.quality import resection
+from mri3d.terrain import monoplot
 
 bp = APIBlueprint("measure", __name__, url_prefix="/api/v1/measure", tag="measure")
 PAIR_POINT = {"pair_id": EXAMPLE_PAIR_ID, "left_px": EXAMPLE_LEFT_PX}
@@ -100,6 +103,27 @@ def measure_polygon(body, query):
     if geojson_out.wants_geojson(query):
         return geojson_out.respond(geojson.measured_polygon(answer, body["closed"]))
     return answer
+
+
+@bp.post("/monoplot")
+@bp.input(MonoplotRequest, arg_name="body", unknown=RAISE, example={"image_id": 5, "px": [640.0, 330.0]})
+@bp.output(MonoplotResult)
+@bp.doc(summary="Measure a point from one image and a terrain model (monoplotting)", responses={
+    404: "Unknown image or terrain map, or no terrain map with an elevation grid for the image's drive",
+    422: "Refused: a pixel outside its image, a camera below the surface, a ray that leaves the DSM or "
+         "grazes it, no hit within max_range_m",
+    503: "The terrain map's grid file is gone from disk"}, description="""\
+The ray of the pixel (lens distortion removed) is followed from the camera until it meets the elevation
+grid of a terrain map of the drive (`terrain_map_id`, default the drive's newest map with a grid): sampled
+every half cell, the first crossing refined to 1e-6 m. The covariance follows to first order from the
+pose covariance, the pixel's `sigma_px` and the DSM's own height sigma `sigma_dsm_m` through the
+surface's tangent plane; each part is reported. `format=geojson` gives a Point Feature.""")
+@bp.input(FormatQuery, location="query", arg_name="query", unknown=RAISE)
+def measure_monoplot(body, query):
+    answer = monoplot.monoplot(get_store(), body["image_id"], body["px"], body.get("terrain_map_id"),
+                               sigma_px=body.get("sigma_px"), sigma_dsm_m=body.get("sigma_dsm_m"),
+                               max_range_m=body.get("max_range_m"))
+    return geojson_out.respond(geojson.measured_point(answer)) if geojson_out.wants_geojson(query) else answer
 
 
 accuracy_bp = APIBlueprint("accuracy", __name__, url_prefix="/api/v1", tag="accuracy")

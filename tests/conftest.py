@@ -133,3 +133,19 @@ def pg_copy(pg_cluster, pg_karlsruhe):
     yield url, pg_karlsruhe[1]
     release(url)
     drop_database(pg_cluster, name)
+
+
+@pytest.fixture(scope="session")
+def karlsruhe_terrain_db(karlsruhe_db, tmp_path_factory):
+    """The bundled drive with its own terrain map (0.25 m grid, ENU heights), recorded in a private copy."""
+    from mri3d.db.store import Store
+    from mri3d.terrain.maps import TerrainOptions, build_terrain, record_map
+
+    root = tmp_path_factory.mktemp("monoplot-karlsruhe")
+    path = copy_db(karlsruhe_db, root / "k.sqlite")
+    with Store(path) as store:
+        report = build_terrain(store, "2010_03_09_drive_0023", root / "map.ply",
+                               TerrainOptions(camera_height_m=1.6, min_spacing_m=0.0), grid_cell_m=0.25,
+                               grid_path=root / "grid.tif")
+        record_map(store, report)
+    return path

@@ -133,6 +133,50 @@ def measure_polygon(pair_id, vertices, db_path, is_open, as_json):
             click.echo(f"{key} {value:.4f} +- {result['sigma_' + key]:.4f}")
 
 
+@measure.command("monoplot")
+@click.argument("image_id", type=int)
+@click.argument("px")
+@db_option
+@click.option("--terrain-map", "terrain_map_id", type=int,
+              help="The terrain map whose grid is the DSM (default: the drive's newest map with a grid).")
+@click.option("--dsm", "dsm_file", type=click.Path(dir_okay=False, exists=True),
+              help="A DSM GeoTIFF instead (any CRS mapped by PROJ; heights as --dsm-heights says).")
+@click.option("--dsm-heights", type=click.Choice(["ellipsoidal", "enu"]), default="ellipsoidal", show_default=True,
+              help="What the --dsm band holds: WGS 84 ellipsoidal heights, or the project frame's ENU up.")
+@click.option("--sigma-dsm-m", type=float, help="The DSM's 1-sigma height error, metres (default 0.10).")
+@click.option("--sigma-px", type=float, help="The pixel's 1-sigma, pixels (default 0.5).")
+@click.option("--max-range-m", type=float, help="How far along the ray to look, metres (default 200).")
+@click.option("--json", "as_json", is_flag=True)
+@reports_errors
+def measure_monoplot(image_id, px, db_path, terrain_map_id, dsm_file, dsm_heights, sigma_dsm_m, sigma_px,
+                     max_range_m, as_json):
+    """The point at PX (U,V, raw pixel) of image IMAGE_ID where its ray meets a terrain model (monoplotting)."""
+    from mri3d.catalog import project_frame
+    from mri3d.measure.rays import load_camera
+    from mri3d.terrain import monoplot
+
+    if dsm_file and terrain_map_id is not None:
+        raise InputError("give --terrain-map or --dsm, not both", "dsm")
+    with open_store(db_path) as store:
+        dsm = None
+        if dsm_file:
+            frame = project_frame(store, load_camera(store, image_id).project_id)
+            dsm = monoplot.Dsm(dsm_file, frame, dsm_heights)
+        result = monoplot.monoplot(store, image_id, _pixel(px, "px"), terrain_map_id, dsm, sigma_px, sigma_dsm_m,
+                                   max_range_m)
+    if as_json:
+        echo_json(result)
+        return
+    pos = result["position"]
+    click.echo(f"point: lat {pos['lat_deg']:.8f}  lon {pos['lon_deg']:.8f}  h {pos['h_m']:.3f} m (ellipsoidal)")
+    click.echo("   enu " + "  ".join(f"{v:10.3f}" for v in pos["enu_m"]) + " m   sigma "
+               + " ".join(f"{v:.3f}" for v in result["sigma_enu_m"]) + " m (pixel only "
+               + " ".join(f"{v:.3f}" for v in result["sigma_pixel_only_enu_m"]) + ", DSM only "
+               + " ".join(f"{v:.3f}" for v in result["sigma_dsm_only_enu_m"]) + ")")
+    click.echo(f"   range {result['range_m']:.2f} m, incidence {result['incidence_deg']:.1f} deg, slope "
+               f"{result['slope_deg']:.1f} deg, DSM: {result['dsm']['source']}")
+
+
 @main.command("accuracy")
 @click.argument("checkpoints", type=click.Path(dir_okay=False))
 @db_option

@@ -24,8 +24,9 @@ METHODS = ("get", "post", "put", "patch", "delete")
 
 
 @pytest.fixture(scope="module")
-def app(karlsruhe_db):
-    return create_app({"DB_PATH": str(karlsruhe_db), "TESTING": True})
+def app(karlsruhe_terrain_db):
+    """The bundled sample with its terrain map (the monoplot example needs one)."""
+    return create_app({"DB_PATH": str(karlsruhe_terrain_db), "TESTING": True})
 
 
 @pytest.fixture(scope="module")
