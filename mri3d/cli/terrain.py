@@ -133,6 +133,48 @@ def _follow(store, drive, out_file, options, voxel_m, cell_m, grid_path, picture
     return report
 
 
+@main.command("calibrate")
+@click.option("--pattern", default="9x6", show_default=True, help="Inner corners of the chessboard, COLUMNSxROWS.")
+@click.option("--square-m", type=float, required=True, help="Side of one square, metres.")
+@click.option("--left", "left_glob", required=True, help="Glob of the left images, e.g. 'DIR/left*.jpg' (quoted).")
+@click.option("--right", "right_glob", required=True, help="Glob of the right images (paired in sorted order).")
+@click.option("--out", "out_file", type=click.Path(dir_okay=False), help="Write the report (with the rig) here.")
+@click.option("--name", default="stereo-rig", show_default=True, help="The rig's name in the manifest.")
+@click.option("--no-jackknife", is_flag=True, help="Skip the jackknife sigmas of the stereo extrinsics.")
+@click.option("--json", "as_json", is_flag=True)
+@reports_errors
+def calibrate_command(pattern, square_m, left_glob, right_glob, out_file, name, no_jackknife, as_json):
+    """Calibrate a stereo rig from chessboard image pairs: both cameras' K and distortion, the stereo extrinsics
+    (T_left_from_right), RMS and per-view errors, sigmas, and the views dropped and why."""
+    import json as json_module
+
+    from mri3d.vision.calibration import Pattern, calibrate
+
+    report = calibrate(left_glob, right_glob, Pattern.parse(pattern, square_m), jackknife=not no_jackknife, name=name)
+    if out_file:
+        Path(out_file).write_text(json_module.dumps(report, indent=1) + "\n")
+    if as_json:
+        echo_json(report)
+        return
+    for side in ("left", "right"):
+        K, s = report["rig"]["cameras"][side]["K"], report["sigmas"][side]
+        click.echo(f"{side:5s}: fx {K[0][0]:.2f} +- {s['fx_px']:.2f}  fy {K[1][1]:.2f} +- {s['fy_px']:.2f}  "
+                   f"cx {K[0][2]:.2f} +- {s['cx_px']:.2f}  cy {K[1][2]:.2f} +- {s['cy_px']:.2f} px   RMS "
+                   f"{report['rms_px'][side]:.3f} px")
+    ext = report["sigmas"].get("extrinsics", {})
+    click.echo(f"baseline {report['baseline_m']:.5f} m" + (f" +- {ext['baseline_m']:.5f} ({ext['method']})"
+                                                             if ext else "") + f", stereo RMS "
+               f"{report['rms_px']['stereo']:.3f} px; rectified y-parallax median "
+               f"{report['rectified_y_parallax_px']['median_abs']:.3f} px, p95 "
+               f"{report['rectified_y_parallax_px']['p95_abs']:.3f} px")
+    click.echo(f"views: {report['views_used']} used, {report['views_dropped']} dropped")
+    for v in report["views"]:
+        if not v["used"]:
+            click.echo(f"  dropped {v['left']} / {v['right']}: {v['reason']}")
+    if out_file:
+        click.echo(f"wrote {out_file} (its rig section goes into a manifest; {report['note']})")
+
+
 @main.command("rig-design")
 @click.option("--baseline-m", type=float, required=True, help="Stereo baseline (m).")
 @click.option("--focal-mm", type=float, required=True, help="Lens focal length (mm).")
