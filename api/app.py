@@ -32,7 +32,7 @@ from marshmallow import RAISE
 
 from mri3d import catalog, geojson
 from mri3d.api import (audit_views, auth, geojson_out, heavy, measure_views, pose_views, problems,
-                       relocalize_views, terrain_views, web_views)
+                       relocalize_views, stac_views, terrain_views, web_views)
 from mri3d.api.context import close_store, discard_thread_store, get_store, stored_id
 from mri3d.api.proxy import TrustedProxyFix
 from mri3d.api.schemas import CrsQuery, Health, Image, ImagePage, ImagesQuery, Pair, PairPage, PairsQuery, Problem
@@ -232,6 +232,7 @@ def create_app(test_config: dict | None = None) -> APIFlask:
     app.register_blueprint(relocalize_views.bp)
     app.register_blueprint(web_views.bp)
     app.register_blueprint(pose_views.bp)
+    app.register_blueprint(stac_views.bp)
     app.teardown_appcontext(close_store)
     problems.register(app)
     auth.register(app)  # bearer tokens before every request; the security scheme in the OpenAPI document

@@ -96,9 +96,9 @@ def demand(role: str) -> dict:
 
 
 def open_to_everyone(app, path: str) -> bool:
-    """Paths that need no token even when reads are closed: everything outside /api/v1 (the measuring page's
-    files) and the description of the API (OpenAPI document, Swagger UI and its files)."""
-    if not path.startswith("/api/v1/"):
+    """Paths that need no token even when reads are closed: everything outside /api/v1 and /stac (the measuring
+    page's files) and the description of the API (OpenAPI document, Swagger UI and its files)."""
+    if not (path.startswith("/api/v1/") or path == "/stac" or path.startswith("/stac/")):
         return True
     described = [p for p in (getattr(app, "spec_path", None), getattr(app, "docs_path", None)) if p]
     return any(path == p or path.startswith(p.rstrip("/") + "/") for p in described)
