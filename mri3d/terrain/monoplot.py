@@ -33,12 +33,15 @@ from mri3d.catalog import check_id, project_frame
 from mri3d.db.store import Store
 from mri3d.errors import GeometryError, InputError, NotFoundError
 from mri3d.frames.geodesy import LocalFrame
+from mri3d.measure.cache import ByteLRU
 from mri3d.measure.rays import DEFAULT_SIGMA_PX, StoredCamera, check_pixel, load_camera
 
 DEFAULT_SIGMA_DSM_M = 0.10
 """Default 1-sigma height error of a DSM, metres, when the caller does not state one."""
 
 DEFAULT_MAX_RANGE_M = 200.0
+DSM_CACHE = ByteLRU(256 * 1024 * 1024, lambda dsm: dsm.band.nbytes)
+"""Terrain grids read once per process, keyed by file (path, modification time, size), heights and frame."""
 MIN_INCIDENCE_DEG = 1.0
 """A ray closer than this to grazing the surface is refused: the hit moves without bound along it."""
 
@@ -54,7 +57,7 @@ class Dsm:
 
     def __init__(self, path: str | Path, frame: LocalFrame, heights: str = "ellipsoidal", label: str | None = None):
         import rasterio
-        from pyproj import CRS, Transformer
+        from pyproj import CRS
 
         if heights not in ("enu", "ellipsoidal"):
             raise InputError("must be 'enu' or 'ellipsoidal'", "dsm_heights")
@@ -72,8 +75,15 @@ class Dsm:
             band[band == nodata] = np.nan
         self.band, self.frame, self.heights, self.label = band, frame, heights, label or str(path)
         self.x0, self.dx, self.y0, self.dy = transform.c, transform.a, transform.f, transform.e
-        self.cell_m = self._cell_size_m(CRS.from_wkt(crs_wkt))
-        self._to_raster = Transformer.from_crs("EPSG:4979", CRS.from_wkt(crs_wkt), always_xy=True)
+        crs = CRS.from_wkt(crs_wkt)
+        self.cell_m = self._cell_size_m(crs)
+        self._crs, self._transformer = crs, None
+        # mri3d's own terrain grids are ENU rasters labelled with the frame's local transverse Mercator
+        # (mri3d.terrain.grid.write_geotiff): their x, y are the frame's e, n, read without PROJ
+        from mri3d.terrain.grid import local_tmerc
+
+        self.enu_grid = heights == "enu" and crs.equals(CRS.from_proj4(local_tmerc(frame).replace(" +type=crs", "")),
+                                                        ignore_axis_order=True)
 
     def _cell_size_m(self, crs) -> float:
         if crs.is_geographic:
@@ -83,8 +93,14 @@ class Dsm:
     def up(self, points_enu: np.ndarray) -> np.ndarray:
         """(N,) ENU up of the surface below (or above) each (N, 3) ENU point; NaN outside the data."""
         p = np.atleast_2d(points_enu)
+        if self.enu_grid:
+            return self._bilinear(p[:, 0], p[:, 1])
         geo = self.frame.geodetic_from_enu(p)
-        x, y = self._to_raster.transform(geo[:, 1], geo[:, 0])
+        if self._transformer is None:                 # made once, when a sample first needs PROJ (~20 ms)
+            from pyproj import Transformer
+
+            self._transformer = Transformer.from_crs("EPSG:4979", self._crs, always_xy=True)
+        x, y = self._transformer.transform(geo[:, 1], geo[:, 0])
         z = self._bilinear(np.asarray(x), np.asarray(y))
         if self.heights == "enu":
             return z
@@ -146,30 +162,39 @@ def intersect_dsm(c: np.ndarray, d: np.ndarray, dsm: Dsm, max_range_m: float = D
         ss = np.atleast_1d(ss)
         return c[2] + ss * d[2] - dsm.up(c + np.outer(ss, d))
 
-    values = g(s)
-    valid = np.nonzero(np.isfinite(values))[0]
-    if not len(valid):
+    first = None
+    for start in range(0, len(s), 512):               # march in chunks: most rays meet the ground early
+        chunk = s[start:start + 512]
+        values = g(chunk)
+        valid = np.nonzero(np.isfinite(values))[0]
+        if first is None:
+            if not len(valid):
+                continue
+            first = int(valid[0])                     # where the ray enters the DSM's area (may start outside)
+            if values[first] <= 0:
+                raise GeometryError(f"the ray enters the DSM's area {chunk[first]:.1f} m from the camera already "
+                                    f"{-values[first]:.2f} m below its surface (the camera below it, or a gap in "
+                                    "the DSM)", FIELD)
+            values, chunk = values[first:], chunk[first:]
+        below = np.nonzero(~(values > 0))[0]
+        if not len(below):
+            continue
+        k = int(below[0])
+        if np.isnan(values[k]):
+            raise GeometryError(f"the ray leaves the DSM's data {chunk[k]:.1f} m from the camera before it meets "
+                                "the surface", FIELD)
+        lo, hi = (chunk[k - 1] if k > 0 else chunk[k] - step), chunk[k]
+        while hi - lo > 1e-6:                         # 64 samples a round: 1/64 of the bracket each time
+            ss = np.linspace(lo, hi, 65)
+            gs = g(ss)
+            j = int(np.nonzero(~(gs > 0))[0][0])
+            if not np.isfinite(gs[j]):
+                raise GeometryError("the DSM has no data where the ray meets it", FIELD)
+            lo, hi = ss[max(j - 1, 0)], ss[j]
+        return 0.5 * (lo + hi)
+    if first is None:
         raise GeometryError(f"the ray does not pass over the DSM's data within {max_range_m:g} m", FIELD)
-    first = int(valid[0])                 # where the ray enters the DSM's area (it may start outside it)
-    if values[first] <= 0:
-        raise GeometryError(f"the ray enters the DSM's area {s[first]:.1f} m from the camera already "
-                            f"{-values[first]:.2f} m below its surface (the camera below it, or a gap in the DSM)",
-                            FIELD)
-    below = first + np.nonzero(~(values[first:] > 0))[0]
-    if not len(below):
-        raise GeometryError(f"the ray does not meet the DSM within {max_range_m:g} m", FIELD)
-    k = int(below[0])
-    if np.isnan(values[k]):
-        raise GeometryError(f"the ray leaves the DSM's data {s[k]:.1f} m from the camera before it meets the "
-                            "surface", FIELD)
-    lo, hi = s[k - 1], s[k]
-    while hi - lo > 1e-6:
-        mid = 0.5 * (lo + hi)
-        gm = g(mid)[0]
-        if not np.isfinite(gm):
-            raise GeometryError("the DSM has no data where the ray meets it", FIELD)
-        lo, hi = (mid, hi) if gm > 0 else (lo, mid)
-    return 0.5 * (lo + hi)
+    raise GeometryError(f"the ray does not meet the DSM within {max_range_m:g} m", FIELD)
 
 
 def _rotated(R: np.ndarray, theta: np.ndarray) -> np.ndarray:
@@ -226,7 +251,11 @@ def terrain_dsm(store: Store, frame: LocalFrame, map_id: int | None, drive_name:
                             " for this image's drive: build one with mri3d terrain build --grid ..."), "terrain_map_id")
     m = max(maps, key=lambda x: x["id"])
     heights = "enu" if m["crs"] == "enu (project frame)" else "ellipsoidal"
-    return Dsm(map_file(store, m["id"], "grid"), frame, heights, label=f"terrain map {m['id']} ({m['drive']})")
+    path = map_file(store, m["id"], "grid")
+    stat = path.stat()
+    key = (str(path), stat.st_mtime_ns, stat.st_size, heights, frame.lat_deg, frame.lon_deg, frame.h_m)
+    return DSM_CACHE.get_or_compute(key, lambda: Dsm(path, frame, heights,
+                                                     label=f"terrain map {m['id']} ({m['drive']})"))
 
 
 def _check_positive(value, field: str, upper: float) -> float:

@@ -197,12 +197,16 @@ def test_monoplot_over_http_refusals_and_geojson(karlsruhe_terrain_db, karlsruhe
     from mri3d.api.app import create_app
 
     client = create_app({"DB_PATH": str(karlsruhe_terrain_db), "TESTING": True}).test_client()
+    from mri3d.terrain.monoplot import DSM_CACHE
+
     body = {"image_id": 9, "px": [380.0, 290.3]}
+    hits = DSM_CACHE.hits
     feature = client.post("/api/v1/measure/monoplot?format=geojson", json=body)
     assert feature.status_code == 200 and feature.headers["Content-Type"] == "application/geo+json"
     answer = client.post("/api/v1/measure/monoplot", json=body).get_json()
     assert json.loads(feature.data)["geometry"]["coordinates"] == [answer["position"][k]
                                                                  for k in ("lon_deg", "lat_deg", "h_m")]
+    assert DSM_CACHE.hits >= hits + 1                 # the grid is read once per process, not per request
     sky = client.post("/api/v1/measure/monoplot", json={"image_id": 9, "px": [640.0, 20.0]})
     assert sky.status_code == 422 and sky.get_json()["field"] == "px"
     outside = client.post("/api/v1/measure/monoplot", json={"image_id": 9, "px": [5000.0, 20.0]})
