@@ -201,22 +201,26 @@ def test_matches_gtsam_triangulation_with_a_camera_set(name, atol_m):
     np.testing.assert_allclose(intersect(K, T, uv).X, theirs, rtol=0, atol=atol_m)
 
 
-@pytest.mark.parametrize("name", SCENES)
-def test_matches_gtsam_levenberg_marquardt_run_to_convergence(name):
+def gtsam_lm_point(K, T, uv, sigma_px: float) -> np.ndarray:
     """gtsam LM on TriangulationFactors (cameras constant) from gtsam's own linear start, tight tolerances."""
-    K, T, X = SCENES[name]()
-    uv = pinhole(K, T, X) + np.random.default_rng(14).normal(0, 0.5, (len(T), 2))
     cameras, point = gtsam_cameras(K, T), gtsam.symbol("p", 0)
     graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
     for camera, z in zip(cameras, uv):
-        graph.add(gtsam.TriangulationFactorCal3_S2(camera, z, gtsam.noiseModel.Isotropic.Sigma(2, 0.5), point))
+        graph.add(gtsam.TriangulationFactorCal3_S2(camera, z, gtsam.noiseModel.Isotropic.Sigma(2, sigma_px), point))
     values.insert(point, gtsam.triangulatePoint3(cameras, list(uv), 1e-9, False))
     params = gtsam.LevenbergMarquardtParams()
     params.setRelativeErrorTol(1e-15)
     params.setAbsoluteErrorTol(1e-15)
     params.setMaxIterations(100)
-    theirs = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize().atPoint3(point)
-    np.testing.assert_allclose(intersect(K, T, uv).X, theirs, rtol=0, atol=1e-8)
+    return gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize().atPoint3(point)
+
+
+@pytest.mark.parametrize("name", SCENES)
+def test_matches_gtsam_levenberg_marquardt_run_to_convergence(name):
+    """gtsam LM on TriangulationFactors (cameras constant) from gtsam's own linear start, tight tolerances."""
+    K, T, X = SCENES[name]()
+    uv = pinhole(K, T, X) + np.random.default_rng(14).normal(0, 0.5, (len(T), 2))
+    np.testing.assert_allclose(intersect(K, T, uv).X, gtsam_lm_point(K, T, uv, 0.5), rtol=0, atol=1e-8)
 
 
 # One point of the Karlsruhe drive (pair 5 of fixtures/karlsruhe, left pixel (699.53, 65.79), its automatic match):
@@ -251,17 +255,7 @@ def test_a_long_narrow_real_intersection_converges_to_gtsams_answer():
     result = intersect(K, T, uv, sigma_px=float.fromhex("0x1.ab6d07c8a0d89p-2"), min_angle_deg=0.25)
     assert result.intersection_angle_deg == pytest.approx(0.331, abs=1e-3)
     assert result.ranges_m.max() == pytest.approx(98.4, abs=0.1)
-    cameras, point = gtsam_cameras(K, T), gtsam.symbol("p", 0)
-    graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
-    for camera, z in zip(cameras, uv):
-        graph.add(gtsam.TriangulationFactorCal3_S2(camera, z, gtsam.noiseModel.Isotropic.Sigma(2, 0.42), point))
-    values.insert(point, gtsam.triangulatePoint3(cameras, list(uv), 1e-9, False))
-    params = gtsam.LevenbergMarquardtParams()
-    params.setRelativeErrorTol(1e-15)
-    params.setAbsoluteErrorTol(1e-15)
-    params.setMaxIterations(100)
-    theirs = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize().atPoint3(point)
-    np.testing.assert_allclose(result.X, theirs, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(result.X, gtsam_lm_point(K, T, uv, 0.42), rtol=0, atol=1e-6)
 
 
 @pytest.mark.parametrize("name", ["stereo", "multi_epoch"])
