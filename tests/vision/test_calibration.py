@@ -213,3 +213,24 @@ def test_opencv_chessboard_set():
     assert abs(fx / M1[0, 0] - 1) < 0.005
     assert r["rectified_y_parallax_px"]["median_abs"] < 0.15
     assert r["views_used"] >= 11
+    # OpenCV's own stereo calibration of the same views in one joint adjustment (intrinsics and extrinsics
+    # together, the same 5-coefficient model) instead of our camera-by-camera fit: the same rig within 0.5 %
+    from mri3d.vision.calibration import find_corners
+
+    board = Pattern(9, 6, 0.025)
+    obj, left, right = [], [], []
+    for v in r["views"]:
+        if v["used"]:
+            corners = [find_corners(cv2.imread(v[side], cv2.IMREAD_GRAYSCALE), board) for side in ("left", "right")]
+            obj.append(board.object_points())
+            left.append(corners[0])
+            right.append(corners[1])
+    K0 = cv2.initCameraMatrix2D(obj, left, (640, 480), 0)
+    K1 = cv2.initCameraMatrix2D(obj, right, (640, 480), 0)
+    rms, A, _, B, _, _, T, _, _ = cv2.stereoCalibrate(obj, left, right, K0, np.zeros(5), K1, np.zeros(5), (640, 480),
+                                                      flags=cv2.CALIB_USE_INTRINSIC_GUESS)
+    print(f"OpenCV joint stereoCalibrate: RMS {rms:.3f} px, fx {A[0, 0]:.2f} / {B[0, 0]:.2f}, baseline "
+          f"{np.linalg.norm(T):.5f} m; ours {fx:.2f} / {r['rig']['cameras']['right']['K'][0][0]:.2f}, "
+          f"{r['baseline_m']:.5f} m")
+    assert abs(r["baseline_m"] / np.linalg.norm(T) - 1) < 0.005
+    assert abs(fx / A[0, 0] - 1) < 0.005 and abs(r["rig"]["cameras"]["right"]["K"][0][0] / B[0, 0] - 1) < 0.005
