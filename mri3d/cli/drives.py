@@ -123,7 +123,6 @@ def listing_options(fn):
 def _listing(kind: str, db_path, near, radius_m, bbox, drive, limit, offset, as_json, as_geojson, sees=None,
              max_range_m=None):
     from mri3d import catalog, geojson
-    from mri3d.measure import visibility
 
     if sees is None and max_range_m is not None:
         raise InputError("goes with --sees", "max_range_m")
@@ -133,9 +132,11 @@ def _listing(kind: str, db_path, near, radius_m, bbox, drive, limit, offset, as_
                           bbox=parse_floats(bbox, 4, "bbox"), drive=drive, limit=limit, offset=offset)
     with open_store(db_path) as store:
         if sees is not None:
+            from mri3d.measure import visibility  # OpenCV and the measurement stack: only for --sees
+
             lat, lon, h = parse_floats(sees, 3, "sees")
-            result = visibility.images_seeing(store, lat, lon, h, max_range_m or visibility.DEFAULT_RANGE_M, drive,
-                                              limit, offset)
+            result = visibility.images_seeing(store, lat, lon, h, max_range_m or visibility.DEFAULT_RANGE_M,
+                                              drive, limit, offset)
         else:
             result = (catalog.list_pairs if kind == "pair" else catalog.list_images)(store, q)
     if as_geojson:
