@@ -281,8 +281,8 @@ def _spatial_query(conn, select: str, geom_of: str, drive_column: str, drive_id,
 
 
 def pair_ids(conn, drive_id=None, bbox=None) -> list[dict]:
-    select = ("SELECT pair.id, pair.t_s, pair.drive_id, pair.frame, pair.left_image_id, image.lat_deg, image.lon_deg, "
-              "image.h_m FROM pair "
+    select = ("SELECT pair.id, pair.t_s, pair.drive_id, pair.frame, pair.left_image_id, pair.right_image_id, "
+              "image.lat_deg, image.lon_deg, image.h_m FROM pair "
               "JOIN image ON image.id = pair.left_image_id")
     return _spatial_query(conn, select, "image.geom", "pair.drive_id", drive_id, bbox, "pair.id")
 

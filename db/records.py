@@ -290,10 +290,10 @@ def _spatial_query(db: Database, select: str, image_column: str, drive_column: s
 
 def pair_ids(db: Database, drive_id: int | None = None,
              bbox: tuple[float, float, float, float] | None = None) -> list[dict]:
-    """Pairs (id, t_s, frame, left image lat/lon/h) in id order, filtered by drive and a
+    """Pairs (id, t_s, frame, both image ids, left image lat/lon/h) in id order, filtered by drive and a
     (min_lat, min_lon, max_lat, max_lon) box searched through the R*Tree."""
-    select = ("SELECT pair.id, pair.t_s, pair.drive_id, pair.frame, pair.left_image_id, image.lat_deg, image.lon_deg, "
-              "image.h_m FROM pair "
+    select = ("SELECT pair.id, pair.t_s, pair.drive_id, pair.frame, pair.left_image_id, pair.right_image_id, "
+              "image.lat_deg, image.lon_deg, image.h_m FROM pair "
               "JOIN image ON image.id = pair.left_image_id")
     return _spatial_query(db, select, "pair.left_image_id", "pair.drive_id", drive_id, bbox, "pair.id")
 

@@ -62,9 +62,10 @@ def _image_id(text: str) -> int | None:
     return None
 
 
-def item(store: Store, row: dict, base: str, mates: dict[int, tuple[int, int, str]]) -> dict:
-    """The STAC item of one image row (``store.get_image``); ``mates``: image id -> (pair id, mate, camera)."""
-    frame = project_frame(store, row["project_id"])
+def item(store: Store, row: dict, base: str, mates: dict[int, tuple[int, int, str]], frame=None) -> dict:
+    """The STAC item of one image row (``store.get_image``); ``mates``: image id -> (pair id, mate, camera);
+    ``frame``: the row's project frame when the caller has it."""
+    frame = frame or project_frame(store, row["project_id"])
     T = np.array(row["T_enu_from_cam"])
     cov = np.array(row["pose_covariance"])
     att = attitude_deg(T[:3, :3])
@@ -107,8 +108,7 @@ def item(store: Store, row: dict, base: str, mates: dict[int, tuple[int, int, st
 
 def _mates(store: Store, drive_id: int) -> dict[int, tuple[int, int, str]]:
     out = {}
-    for p in store.pair_ids(drive_id):
-        pair = store.get_pair(p["id"])
+    for pair in store.pair_ids(drive_id):
         out[pair["left_image_id"]] = (pair["id"], pair["right_image_id"], "left")
         out[pair["right_image_id"]] = (pair["id"], pair["left_image_id"], "right")
     return out
@@ -276,11 +276,15 @@ def search(store: Store, base: str, bbox=None, datetime_range=None, intersects=N
     page = matches[offset:offset + limit]
     features = []
     mates_by_drive: dict[int, dict] = {}
+    frames: dict = {}
     full = {r["id"]: r for r in store.get_images([r["id"] for _, r in page])}
     for drive, r in page:
         if drive["id"] not in mates_by_drive:
             mates_by_drive[drive["id"]] = _mates(store, drive["id"])
-        features.append(item(store, full[r["id"]], base, mates_by_drive[drive["id"]]))
+        row = full[r["id"]]
+        if row["project_id"] not in frames:
+            frames[row["project_id"]] = project_frame(store, row["project_id"])
+        features.append(item(store, row, base, mates_by_drive[drive["id"]], frames[row["project_id"]]))
     out = {"type": "FeatureCollection", "features": features, "numberMatched": len(matches),
            "numberReturned": len(features), "links": [{"rel": "root", "type": "application/json", "href": base}]}
     if offset + limit < len(matches):

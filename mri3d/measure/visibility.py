@@ -23,13 +23,14 @@ import cv2
 import numpy as np
 
 from mri3d.adjustment.errors import DegenerateGeometry
-from mri3d.adjustment.intersection import intersect
+from mri3d.adjustment.intersection import intersect, project
 from mri3d.catalog import PairQuery, project_frame
 from mri3d.db.store import Store
-from mri3d.errors import InputError, NotFoundError
+from mri3d.errors import GeometryError, InputError, NotFoundError
 from mri3d.frames.geodesy import check_geodetic, near_box
 from mri3d.measure.rays import (DEFAULT_SIGMA_PX, MIN_INTERSECTION_ANGLE_DEG, StoredCamera, joint_pose_covariance,
                                 load_camera)
+from mri3d.vision.rectification import undistorted_pixels
 
 MAX_RANGE_M = 10_000.0
 """Largest ``max_range_m`` a query may ask for, metres."""
@@ -55,9 +56,13 @@ def images_seeing(store: Store, lat_deg: float, lon_deg: float, h_m: float, max_
         drive_id = found["id"]
     rows = store.image_ids(drive_id, near_box(lat_deg, lon_deg, max_range_m))
     seen = {}
+    point_in_project: dict[int, np.ndarray] = {}        # the point in each project's ENU frame, metres
     for row in rows:
         camera = load_camera(store, row["id"], row["pair_id"])
-        X_enu = project_frame(store, camera.project_id).enu_from_geodetic(lat_deg, lon_deg, h_m)[0]
+        if camera.project_id not in point_in_project:
+            point_in_project[camera.project_id] = project_frame(store, camera.project_id).enu_from_geodetic(
+                lat_deg, lon_deg, h_m)[0]
+        X_enu = point_in_project[camera.project_id]
         view = _view(camera, X_enu, max_range_m)
         if view is not None:
             seen[row["id"]] = (row, camera, X_enu, view)
@@ -100,24 +105,25 @@ def _view(camera: StoredCamera, X_enu: np.ndarray, max_range_m: float) -> dict |
 
 
 def _distortion_is_monotonic(camera: StoredCamera, X_cam: np.ndarray) -> bool:
-    """True when undistorting the projected pixel gives the point's own normalised ray back (1e-6)."""
+    """True when undistorting the projected pixel gives the point's own normalised ray back (1e-6): beyond the
+    fold, the pixel undistorts to the other (real) ray through it."""
     x = X_cam[:2] / X_cam[2]
-    px = cv2.projectPoints(X_cam[None], np.zeros(3), np.zeros(3), camera.K, camera.dist)[0]
-    back = cv2.undistortPoints(px, camera.K, camera.dist,
-                               criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)).reshape(2)
+    px = cv2.projectPoints(X_cam[None], np.zeros(3), np.zeros(3), camera.K, camera.dist)[0].reshape(1, 2)
+    try:
+        ideal = undistorted_pixels(px, camera.K, camera.dist)[0]
+    except GeometryError:
+        return False
+    back = np.linalg.solve(camera.K, np.array([ideal[0], ideal[1], 1.0]))[:2]
     return bool(np.linalg.norm(back - x) < 1e-6)
 
 
 def _predicted(cameras: list[StoredCamera], X_enu: np.ndarray, sigma_px: float) -> dict:
     """What a measurement of the point in this pair would report: the intersection of its exact projections."""
     K = np.array([c.K for c in cameras])
-    T = np.array([c.T_enu_from_cam for c in cameras])
-    uv = []
-    for cam in cameras:
-        p = cam.K @ cam.T_enu_from_cam[:3, :3].T @ (X_enu - cam.T_enu_from_cam[:3, 3])
-        uv.append(p[:2] / p[2])                      # undistorted pixels, as the intersection takes them
+    T_enu_from_cam = np.array([c.T_enu_from_cam for c in cameras])
     try:
-        r = intersect(K, T, np.array(uv), sigma_px, joint_pose_covariance(cameras),
+        uv = project(K, T_enu_from_cam, X_enu)         # undistorted pixels, as the intersection takes them
+        r = intersect(K, T_enu_from_cam, uv, sigma_px, joint_pose_covariance(cameras),
                       min_angle_deg=MIN_INTERSECTION_ANGLE_DEG)
     except DegenerateGeometry as exc:
         return {"refused": exc.reason}

@@ -35,6 +35,7 @@ from mri3d.errors import GeometryError, InputError, NotFoundError
 from mri3d.frames.geodesy import LocalFrame
 from mri3d.measure.cache import ByteLRU
 from mri3d.measure.rays import DEFAULT_SIGMA_PX, StoredCamera, check_pixel, load_camera
+from mri3d.vision.rectification import undistorted_pixels
 
 DEFAULT_SIGMA_DSM_M = 0.10
 """Default 1-sigma height error of a DSM, metres, when the caller does not state one."""
@@ -141,12 +142,8 @@ class Monoplot:
 def ray_direction(K: np.ndarray, dist: np.ndarray, R_enu_from_cam: np.ndarray, px: np.ndarray,
                   rectified: bool = False) -> np.ndarray:
     """Unit ENU direction of the ray of raw pixel ``px`` (distortion removed unless the image is rectified)."""
-    if rectified or not np.any(dist):
-        xy = np.linalg.solve(K, np.array([px[0], px[1], 1.0]))[:2]
-    else:
-        xy = cv2.undistortPoints(np.asarray(px, float).reshape(1, 1, 2), K, np.asarray(dist, float),
-                                 criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-14)).reshape(2)
-    d = R_enu_from_cam @ np.array([xy[0], xy[1], 1.0])
+    ideal = px if rectified else undistorted_pixels(np.asarray(px, float).reshape(1, 2), K, dist)[0]
+    d = R_enu_from_cam @ np.linalg.solve(K, np.array([ideal[0], ideal[1], 1.0]))
     return d / np.linalg.norm(d)
 
 
