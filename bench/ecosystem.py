@@ -11,7 +11,12 @@ Every figure is a median over repeated in-process requests (the Flask test clien
 - monoplot: ``POST /measure/monoplot`` on the drive's own terrain map (built here, 0.25 m grid) against
   ``POST /measure/point`` with the right pixel given (the intersection alone, no matching);
 - calibrate: ``mri3d.vision.calibration.calibrate`` on the OpenCV chessboard set (../shared; skipped
-  without it), with and without the jackknife.
+  without it), with and without the jackknife;
+- karlsruhe40: the 40-pair Karlsruhe drive of ../shared (skipped without it), ingested with features and
+  mapped (0.25 m grid): the STAC collection and the GeoJSON track; at seeded left pixels of the lower image
+  half (road, kerbs, cars) answered by the point matcher, the same pixel monoplotted on the drive's own grid
+  (distance to the stereo point, squared Mahalanobis distance with the independent parts: stereo image-only,
+  monoplot pixel and DSM) and ``sees`` of the stereo point (its own pair found, and its pixel there).
 
 Run from the repository root; writes bench/results/ecosystem.json:
 
@@ -126,6 +131,71 @@ def calibration_section() -> dict:
     return out
 
 
+def karlsruhe40_section(work: Path, points: int = 200) -> dict:
+    from bench.ingest import karlsruhe_manifest
+
+    manifest, source = karlsruhe_manifest(work / "k40")
+    if source != "../shared/data/karlsruhe_2010_03_09_drive_0023":
+        print("[bench] karlsruhe40: ../shared/data/karlsruhe_2010_03_09_drive_0023 is not there: skipped",
+              file=sys.stderr)
+        return {"skipped": "../shared/data/karlsruhe_2010_03_09_drive_0023 is not there"}
+    from mri3d.api.app import create_app
+    from mri3d.db.store import Store
+    from mri3d.ingest.drive import ingest
+    from mri3d.ingest.manifest import load_manifest
+    from mri3d.terrain.maps import TerrainOptions, build_terrain, record_map
+
+    db = work / "k40.sqlite"
+    with Store(db) as store:
+        ingest(store, load_manifest(manifest))
+        record_map(store, build_terrain(store, DRIVE, work / "k40.ply", TerrainOptions(camera_height_m=1.6,
+                                        min_spacing_m=0.0), grid_cell_m=0.25, grid_path=work / "k40.tif"))
+    c = create_app({"DB_PATH": str(db), "TESTING": True}).test_client()
+    n_pairs = c.get("/api/v1/pairs?limit=1").get_json()["total"]
+    stac_items = c.get(f"/stac/collections/{DRIVE}/items?limit=1").get_json()["numberMatched"]
+    track = c.get(f"/api/v1/drives/{DRIVE}/track").get_json()
+    rng = np.random.default_rng(0)
+    distances, m2, sees_found, sees_px = [], [], [], []
+    for _ in range(points):
+        body = {"pair_id": int(rng.integers(1, n_pairs + 1)),
+                "left_px": [float(rng.uniform(40, 1300)), float(rng.uniform(200, 340))]}
+        stereo = c.post("/api/v1/measure/point", json=body)
+        if stereo.status_code != 200:
+            continue
+        s = stereo.get_json()
+        mono = c.post("/api/v1/measure/monoplot", json={"image_id": s["image_ids"][0], "px": body["left_px"]})
+        if mono.status_code == 200:
+            m = mono.get_json()
+            d = np.subtract(m["position"]["enu_m"], s["position"]["enu_m"])
+            C = np.diag(np.square(s["sigma_image_only_enu_m"]) + np.square(m["sigma_pixel_only_enu_m"])
+                        + np.square(m["sigma_dsm_only_enu_m"]))
+            distances.append(float(np.linalg.norm(d)))
+            m2.append(float(d @ np.linalg.solve(C, d)))
+        p = s["position"]
+        seen = c.get(f"/api/v1/images?sees={p['lat_deg']},{p['lon_deg']},{p['h_m']}&limit=1000").get_json()["items"]
+        own = [it for it in seen if it["id"] == s["image_ids"][0]]
+        sees_found.append(bool(own) and own[0]["pair_sees"])
+        if own:
+            sees_px.append(float(np.hypot(*np.subtract(own[0]["px"], body["left_px"]))))
+    m2 = np.array(m2)
+    out = {"pairs": n_pairs, "stac_items": stac_items, "track_exposures": track["properties"]["exposures"],
+           "track_length_horizontal_m": track["properties"]["length_horizontal_m"],
+           "stereo_points": len(sees_found), "monoplotted": len(distances),
+           "monoplot_vs_stereo_m": {"median": float(np.median(distances)), "p90": float(np.percentile(distances, 90)),
+                                    "max": float(np.max(distances))},
+           "monoplot_vs_stereo_mahalanobis2": {"median": float(np.median(m2)),
+                                               "within_95pct_bound_7.81": float(np.mean(m2 <= 7.815)),
+                                               "within_99pct_bound_11.34": float(np.mean(m2 <= 11.34))},
+           "sees_finds_its_own_pair": float(np.mean(sees_found)),
+           "sees_pixel_vs_clicked_px": {"median": float(np.median(sees_px)), "max": float(np.max(sees_px))}}
+    print(f"[bench] karlsruhe40: {n_pairs} pairs, {stac_items} STAC items, track "
+          f"{out['track_length_horizontal_m']:.1f} m; "
+          f"{len(distances)} monoplots vs stereo: median {out['monoplot_vs_stereo_m']['median']:.3f} m, "
+          f"{out['monoplot_vs_stereo_mahalanobis2']['within_95pct_bound_7.81']:.1%} within the 95 % bound; sees "
+          f"found its own pair for {out['sees_finds_its_own_pair']:.1%}", file=sys.stderr)
+    return out
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeat", type=int, default=30)
@@ -135,7 +205,8 @@ def main() -> int:
         db = Path(work) / "demo.sqlite"
         ingest_demo(str(db))
         result = {"benchmark": "ecosystem", **provenance(), "database": "demo (10 Karlsruhe pairs)",
-                  "http_in_process": http_sections(db, args.repeat), "calibrate": calibration_section()}
+                  "http_in_process": http_sections(db, args.repeat), "calibrate": calibration_section(),
+                  "karlsruhe40": karlsruhe40_section(Path(work))}
     print(f"[bench] wrote {write_result(args.out, result)}", file=sys.stderr)
     return 0
 
