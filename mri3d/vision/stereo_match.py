@@ -844,27 +844,69 @@ def _quadratic_peak(f: np.ndarray, score: float) -> tuple[np.ndarray, float, flo
     return step, c_uu, rho
 
 
+_BSPLINE_POWERS = np.array([[1.0, 4.0, 1.0, 0.0],      # rows: 1, t, t^2, t^3; columns: taps -1 .. 2 (times 6)
+                            [-3.0, 0.0, 3.0, 0.0],
+                            [3.0, -6.0, 3.0, 0.0],
+                            [-1.0, 3.0, -3.0, 1.0]]) / 6.0
+
+
+def _bspline_weights(t: np.ndarray) -> np.ndarray:
+    """(k, 4) cubic B-spline weights of the taps floor(x) - 1 .. floor(x) + 2 for the fractional parts ``t`` (k,)."""
+    return np.power(t[:, None], np.arange(4.0)) @ _BSPLINE_POWERS
+
+
+@functools.lru_cache(maxsize=16)
+def _window_taps(k: int, hw: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Tap offsets (1, 2 hw + 1, 4) of a window's samples from floor(centre), and the window and sample indices
+    (k, 1, 1) and (1, 2 hw + 1, 1) that place them (:meth:`_Resampler._pass`)."""
+    offsets = np.arange(-hw, hw + 1)[None, :, None] + np.arange(-1, 3)[None, None, :]
+    return offsets, np.arange(k)[:, None, None], np.arange(2 * hw + 1)[None, :, None]
+
+
 class _Resampler:
     """Grey values of the right image at arbitrary subpixel positions (cubic B-spline, exact coordinates).
 
     Not ``cv2.remap``: OpenCV quantises interpolation positions to 1/32 px, which
-    shows up as a +-0.03 px dither of the refined peak.
+    shows up as a +-0.03 px dither of the refined peak. The spline is
+    ``scipy.ndimage.spline_filter`` of the region (``mode="mirror"``), evaluated
+    as a tensor product: every window of a grid of offsets shares its fractional
+    position, so a window is two 4-tap passes (what ``map_coordinates`` computes,
+    without its per-sample generic path).
     """
+
+    PAD = 4  # mirrored coefficients on each side: positions may reach a few pixels past a clipped region
 
     def __init__(self, right: np.ndarray, x: float, y: float, half: int):
         hR, wR = right.shape[:2]
         self.c0, self.r0 = max(int(x) - half, 0), max(int(y) - half, 0)
         region = _gray(right[self.r0:min(int(y) + half + 1, hR), self.c0:min(int(x) + half + 1, wR)])
-        self.coeffs = ndimage.spline_filter(region.astype(np.float64), order=3, mode="mirror")
+        coeffs = ndimage.spline_filter(region.astype(np.float64), order=3, mode="mirror")
+        self.coeffs = np.pad(coeffs, self.PAD, mode="reflect")  # numpy's "reflect" is scipy's "mirror"
 
-    def patches(self, xs: np.ndarray, ys: np.ndarray, hw: int) -> np.ndarray:
-        """(n, 2 hw + 1, 2 hw + 1) windows centred on the n points (xs, ys) of the right image, in one call
-        (``scipy.ndimage.map_coordinates``)."""
-        g = np.arange(-hw, hw + 1, dtype=np.float64)
-        rows = (np.asarray(ys, dtype=np.float64) - self.r0)[:, None, None] + g[None, :, None]
-        cols = (np.asarray(xs, dtype=np.float64) - self.c0)[:, None, None] + g[None, None, :]
-        rows, cols = np.broadcast_arrays(rows, cols)
-        return ndimage.map_coordinates(self.coeffs, [rows, cols], order=3, mode="mirror", prefilter=False)
+    def _pass(self, positions: np.ndarray, hw: int, lo: int, n: int) -> np.ndarray:
+        """(n, k, 2 hw + 1) banded weights: coefficient ``lo + i`` (padded index) -> sample g of window k."""
+        base = np.floor(positions)
+        offsets, k, g = _window_taps(len(positions), hw)
+        index = base.astype(np.int64)[:, None, None] + (offsets + (self.PAD - lo))   # (k, 2hw+1, 4)
+        if index.min() < 0 or index.max() > n - 1:
+            raise GeometryError("the subpixel refinement left the resampled region", FIELD)
+        weights = np.zeros((n, len(positions), 2 * hw + 1))
+        weights[index, k, g] = _bspline_weights(positions - base)[:, None, :]
+        return weights
+
+    def grid(self, xs: np.ndarray, ys: np.ndarray, hw: int) -> np.ndarray:
+        """(len(ys), len(xs), 2 hw + 1, 2 hw + 1) windows of the right image centred on every (x, y) of the grid
+        ``xs`` x ``ys`` (image pixels)."""
+        xs = np.asarray(xs, dtype=np.float64) - self.c0
+        ys = np.asarray(ys, dtype=np.float64) - self.r0
+        c_lo = max(int(np.floor(xs.min())) - hw - 1 + self.PAD, 0)
+        c_hi = min(int(np.floor(xs.max())) + hw + 3 + self.PAD, self.coeffs.shape[1])
+        r_lo = max(int(np.floor(ys.min())) - hw - 1 + self.PAD, 0)
+        r_hi = min(int(np.floor(ys.max())) + hw + 3 + self.PAD, self.coeffs.shape[0])
+        wx = self._pass(xs, hw, c_lo, c_hi - c_lo).reshape(c_hi - c_lo, -1)     # (cols, x * g)
+        wy = self._pass(ys, hw, r_lo, r_hi - r_lo).reshape(r_hi - r_lo, -1)     # (rows, y * h)
+        out = wy.T @ (self.coeffs[r_lo:r_hi, c_lo:c_hi] @ wx)                    # (y * h, x * g)
+        return out.reshape(len(ys), 2 * hw + 1, len(xs), 2 * hw + 1).transpose(0, 2, 1, 3)
 
 
 def _ncc_around(resampler: _Resampler, template: np.ndarray, mask, x: float, y: float, two_d: bool,
@@ -875,18 +917,20 @@ def _ncc_around(resampler: _Resampler, template: np.ndarray, mask, x: float, y: 
     ``mask**2``, means by ``mask``), evaluated for the 9 (or 3) resampled windows at once, in float64.
     """
     hw = template.shape[0] // 2
-    offsets_v = (-h, 0.0, h) if two_d else (0.0,)
-    dv, du = np.meshgrid(np.array(offsets_v), np.array((-h, 0.0, h)), indexing="ij")
-    patches = resampler.patches(x + du.ravel(), y + dv.ravel(), hw)
-    return _valid_ncc(_weighted_ncc_of_patches(patches, template, mask).reshape(dv.shape))
+    offsets_v = np.array((-h, 0.0, h) if two_d else (0.0,))
+    patches = resampler.grid(x + np.array((-h, 0.0, h)), y + offsets_v, hw)
+    n_v = len(offsets_v)
+    ncc = _weighted_ncc_of_patches(patches.reshape(n_v * 3, 2 * hw + 1, 2 * hw + 1), template, mask)
+    return _valid_ncc(ncc.reshape(n_v, 3))
 
 
 def _weighted_ncc_of_patches(patches: np.ndarray, template: np.ndarray, mask) -> np.ndarray:
     """(n,) masked TM_CCOEFF_NORMED of the template against each of the (n, h, w) windows (NaN when flat)."""
-    T = template.astype(np.float64)
-    M = np.ones_like(T) if mask is None else mask.astype(np.float64)
-    t = M * (T - (M * T).sum() / M.sum())                                        # M (T - a)
-    P = patches.astype(np.float64)
-    q = M * (P - (np.tensordot(P, M, axes=2) / M.sum())[:, None, None])          # M (I - b), per window
+    T = template.astype(np.float64).ravel()
+    M = np.ones_like(T) if mask is None else mask.astype(np.float64).ravel()
+    m_sum = M.sum()
+    t = M * (T - (M @ T) / m_sum)                                                # M (T - a)
+    P = patches.reshape(len(patches), -1).astype(np.float64)
+    q = M * (P - (P @ M / m_sum)[:, None])                                       # M (I - b), per window
     with np.errstate(divide="ignore", invalid="ignore"):
-        return np.tensordot(q, t, axes=2) / np.sqrt((q * q).sum(axis=(1, 2)) * (t * t).sum())
+        return (q @ t) / np.sqrt(np.einsum("ij,ij->i", q, q) * (t @ t))

@@ -952,3 +952,27 @@ def test_pair_sums_of_other_images_are_refused(motorcycle):
     assert sums.get("right", 15, 15 / 4) is not None and sums.get("right", 15, 2.0) is None
     h, w = motorcycle["left"].shape[:2]
     assert sums.memory_bytes() == sum(4 * h * w + 2 * 4 * (h - 2 * hw) * (w - 2 * hw) for hw in (7, 7, 4))
+
+
+@pytest.mark.parametrize("centre", [(40, 30), (7, 7), (72, 52)])
+def test_resampled_windows_are_scipys_cubic_spline(centre):
+    """The refinement's separable B-spline windows equal scipy's map_coordinates (order 3, mirror), also where
+    the region is clipped by the image border and taps reach past it."""
+    from scipy import ndimage
+
+    rng = np.random.default_rng(5)
+    image = rng.uniform(0, 255, (60, 80)).astype(np.float32)
+    x0, y0 = centre
+    resampler = stereo_match._Resampler(image, x0, y0, 15)
+    region = image[max(y0 - 15, 0):y0 + 16, max(x0 - 15, 0):x0 + 16].astype(np.float64)
+    coeffs = ndimage.spline_filter(region, order=3, mode="mirror")
+    for _ in range(20):
+        xs = x0 + rng.uniform(-1.5, 1.5) + np.array([-0.5, 0.0, 0.5])
+        ys = y0 + rng.uniform(-1.5, 1.5) + np.array([-0.5, 0.0, 0.5])
+        windows = resampler.grid(xs, ys, 7)
+        g = np.arange(-7, 8)
+        for a, y in enumerate(ys):
+            for b, x in enumerate(xs):
+                rows, cols = np.meshgrid(y - resampler.r0 + g, x - resampler.c0 + g, indexing="ij")
+                expected = ndimage.map_coordinates(coeffs, [rows, cols], order=3, mode="mirror", prefilter=False)
+                np.testing.assert_allclose(windows[a, b], expected, rtol=0, atol=1e-9)
