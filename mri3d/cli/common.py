@@ -13,13 +13,15 @@ import functools
 import json
 import os
 import sys
+from typing import TYPE_CHECKING
 
 import click
 
-from mri3d.db.common import LocationError
-from mri3d.db.locations import connect
-from mri3d.db.store import DatabaseError, Store
+from mri3d.db.common import DatabaseError, LocationError
 from mri3d.errors import InputError, Mri3dError
+
+if TYPE_CHECKING:
+    from mri3d.db.store import Store
 
 DEFAULT_DB = "mri3d.sqlite"
 
@@ -77,6 +79,8 @@ def reports_errors(fn):
 def open_store(db_path: str, create: bool = False) -> Store:
     """The store at ``db_path`` (a path or a postgresql:// URL, with the command's --images-dir); only ingest
     commands create a new one."""
+    from mri3d.db.locations import connect  # numpy and sqlite-utils: not for --help or --version
+
     try:
         return connect(db_path, images_dir=images_dir(), create=create)
     except LocationError as exc:  # bad input: exit 2

@@ -112,7 +112,7 @@ def serve(db_path, host, port, workers, threads, timeout, heavy_processes, heavy
     }
     import mri3d.api.app  # noqa: F401  imported once here: the forked workers only build their app (~50 ms)
 
-    Mri3dServer(config, options).run()
+    gunicorn_server(config, options).run()
 
 
 def heavy_threads(heavy_processes: int, heavy_queue: int) -> int:
@@ -173,27 +173,26 @@ def public_origin(public_url: str | None, host: str, port: int, proxy_hops: int)
     return f"http://{_url_host(host)}:{port}"
 
 
-def _gunicorn_base():
+def gunicorn_server(app_config: dict, options: dict):
+    """gunicorn with mri3d's app factory: each worker builds its own app after the fork. gunicorn is imported
+    here, when a server starts, not with the command line."""
     from gunicorn.app.base import BaseApplication
 
-    return BaseApplication
+    class Mri3dServer(BaseApplication):
+        def __init__(self):
+            self.app_config = app_config
+            self.options = options
+            super().__init__()
 
+        def load_config(self):
+            for key, value in self.options.items():
+                if value is not None and key in self.cfg.settings:  # a setting this gunicorn does not know: skipped
+                    self.cfg.set(key, value)
 
-class Mri3dServer(_gunicorn_base()):
-    """gunicorn with mri3d's app factory: each worker builds its own app after the fork."""
+        def load(self):
+            return worker_app(self.app_config)
 
-    def __init__(self, app_config: dict, options: dict):
-        self.app_config = app_config
-        self.options = options
-        super().__init__()
-
-    def load_config(self):
-        for key, value in self.options.items():
-            if value is not None and key in self.cfg.settings:  # a setting this gunicorn does not know is skipped
-                self.cfg.set(key, value)
-
-    def load(self):
-        return worker_app(self.app_config)
+    return Mri3dServer()
 
 
 def worker_app(config: dict):

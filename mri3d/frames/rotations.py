@@ -18,8 +18,9 @@ All angles are radians.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 R_cam_from_photo = np.diag([1.0, -1.0, -1.0])
 
@@ -44,17 +45,34 @@ def R_nav_from_imu_from_rpy(roll: float, pitch: float, yaw: float) -> np.ndarray
     return Rz(yaw) @ Ry(pitch) @ Rx(roll)
 
 
+GIMBAL_LOCK_COS = 1e-9
+"""Below this cosine of the middle angle the first and third angles are not separable: the third is set to 0
+(what ``scipy.spatial.transform.Rotation.as_euler`` does, without its warning)."""
+
+
 def rpy_from_R_nav_from_imu(R_nav_from_imu: np.ndarray) -> tuple[float, float, float]:
-    """Inverse of :func:`R_nav_from_imu_from_rpy`: (roll, pitch, yaw) in radians."""
-    yaw, pitch, roll = Rotation.from_matrix(R_nav_from_imu).as_euler("ZYX")
-    return float(roll), float(pitch), float(yaw)
+    """Inverse of :func:`R_nav_from_imu_from_rpy`: (roll, pitch, yaw) in radians, pitch in [-pi/2, pi/2].
+
+    Closed form (not scipy's Rotation: importing scipy.spatial costs a command line ~0.3 s); at pitch
+    +-90 deg roll is 0 and yaw takes the whole turn about the vertical.
+    """
+    R = np.asarray(R_nav_from_imu, dtype=float)
+    cos_pitch = math.hypot(R[0, 0], R[1, 0])
+    pitch = math.atan2(-R[2, 0], cos_pitch)
+    if cos_pitch < GIMBAL_LOCK_COS:
+        return 0.0, pitch, math.atan2(-R[0, 1], R[1, 1])
+    return math.atan2(R[2, 1], R[2, 2]), pitch, math.atan2(R[1, 0], R[0, 0])
 
 
 def opk_from_R_enu_from_cam(R_enu_from_cam: np.ndarray) -> tuple[float, float, float]:
-    """(omega, phi, kappa) in radians of ``R_enu_from_photo = Rx(w) Ry(p) Rz(k)``."""
-    R_enu_from_photo = R_enu_from_cam @ R_cam_from_photo
-    omega, phi, kappa = Rotation.from_matrix(R_enu_from_photo).as_euler("XYZ")
-    return float(omega), float(phi), float(kappa)
+    """(omega, phi, kappa) in radians of ``R_enu_from_photo = Rx(w) Ry(p) Rz(k)``, phi in [-pi/2, pi/2]; at
+    phi +-90 deg kappa is 0."""
+    R = np.asarray(R_enu_from_cam, dtype=float) @ R_cam_from_photo
+    cos_phi = math.hypot(R[0, 0], R[0, 1])
+    phi = math.atan2(R[0, 2], cos_phi)
+    if cos_phi < GIMBAL_LOCK_COS:
+        return math.atan2(R[2, 1], R[1, 1]), phi, 0.0
+    return math.atan2(-R[1, 2], R[2, 2]), phi, math.atan2(-R[0, 1], R[0, 0])
 
 
 def R_enu_from_cam_from_opk(omega: float, phi: float, kappa: float) -> np.ndarray:

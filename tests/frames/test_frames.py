@@ -148,3 +148,26 @@ def test_invert_T():
 def test_a_level_camera_looking_north_has_omega_plus_90():
     R_enu_from_cam = np.array([[1.0, 0, 0], [0, 0, 1.0], [0, -1.0, 0]])  # x east, y down, z (optical axis) north
     assert opk_from_R_enu_from_cam(R_enu_from_cam) == pytest.approx((np.pi / 2, 0, 0), abs=1e-12)
+
+
+def test_euler_angles_agree_with_scipy_including_gimbal_lock():
+    """The closed forms give scipy Rotation.as_euler's angles (ZYX for roll/pitch/yaw, XYZ for omega/phi/kappa),
+    on random rotations and where the middle angle is +-90 deg (the third angle then 0, as scipy sets it)."""
+    import warnings
+
+    from scipy.spatial.transform import Rotation
+
+    from mri3d.frames.rotations import R_cam_from_photo, R_nav_from_imu_from_rpy
+
+    rng = np.random.default_rng(11)
+    matrices = list(Rotation.random(200, random_state=3).as_matrix())
+    matrices += [R_nav_from_imu_from_rpy(rng.uniform(-3, 3), s * np.pi / 2, rng.uniform(-3, 3)) for s in (1, -1)]
+    matrices += [R_enu_from_cam_from_opk(rng.uniform(-3, 3), s * np.pi / 2, rng.uniform(-3, 3))
+                 for s in (1, -1)]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # scipy's gimbal-lock warning
+        for R in matrices:
+            yaw, pitch, roll = Rotation.from_matrix(R).as_euler("ZYX")
+            np.testing.assert_allclose(rpy_from_R_nav_from_imu(R), (roll, pitch, yaw), rtol=0, atol=1e-9)
+            omega, phi, kappa = Rotation.from_matrix(R @ R_cam_from_photo).as_euler("XYZ")
+            np.testing.assert_allclose(opk_from_R_enu_from_cam(R), (omega, phi, kappa), rtol=0, atol=1e-9)
