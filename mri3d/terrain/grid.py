@@ -49,7 +49,7 @@ def _as_rgb(rgb, n: int) -> np.ndarray:
     if c.dtype != np.uint8:
         if not np.issubdtype(c.dtype, np.integer) or c.min(initial=0) < 0 or c.max(initial=0) > 255:
             raise InputError("must be uint8 colours (0-255)", "rgb")
-    return c.astype(np.uint8)
+    return c if c.dtype == np.uint8 else c.astype(np.uint8)
 
 
 def _fixed(values: np.ndarray) -> np.ndarray:
@@ -60,10 +60,15 @@ def _fixed(values: np.ndarray) -> np.ndarray:
     return q.astype(np.int64)
 
 
+def _check_index_range(lo, hi) -> None:
+    if np.min(lo) < -_HALF or np.max(hi) >= _HALF:
+        raise InputError("points span more than 2**20 cells from the grid origin", "points_enu")
+
+
 def _pack(idx: np.ndarray) -> np.ndarray:
     """Pack (N, k) integer indices (|i| < 2**20) into one int64 per row."""
-    if idx.size and (idx.min() < -_HALF or idx.max() >= _HALF):
-        raise InputError("points span more than 2**20 cells from the grid origin", "points_enu")
+    if idx.size:
+        _check_index_range(idx.min(), idx.max())
     key = np.zeros(len(idx), dtype=np.int64)
     for j in range(idx.shape[1]):
         key = (key << _BITS) | (idx[:, j].astype(np.int64) + _HALF)
@@ -78,50 +83,169 @@ def _unpack(key: np.ndarray, k: int) -> np.ndarray:
     return out
 
 
+MERGE_MIN_ROWS = 1 << 20
+"""Rows of added data held back before they are merged into the sorted accumulator (amortised: a merge also
+waits until the held rows outnumber the merged ones, so a long drive is merged O(log n) times, not per chunk)."""
+
+CHUNK_POINTS = 1 << 20
+"""Points a :class:`VoxelGrid` reduces at a time (bounded memory whatever one ``add`` is given)."""
+
+DENSE_CELLS_PER_POINT = 16
+"""A chunk whose bounding box has at most this many voxels per point is reduced with counting (bincount);
+a sparser one by sorting its keys."""
+
+
 class _SparseSums:
-    """Sorted unique int64 keys with per-key int64 sums, float minima and maxima."""
+    """Sorted unique int64 keys with per-key int64 sums, float minima and maxima.
+
+    Added rows (keys in any order, repeated or not) are held and merged in batches: one stable sort of the
+    merged keys and the new ones (sorted runs: timsort merges them), then a reduction per key. Integer sums,
+    minima and maxima do not depend on the order, so neither does the result.
+    """
 
     def __init__(self, n_sum: int, n_ext: int = 0):
-        self.keys = np.zeros(0, dtype=np.int64)
-        self.sums = np.zeros((0, n_sum), dtype=np.int64)
-        self.mins = np.zeros((0, n_ext))
-        self.maxs = np.zeros((0, n_ext))
+        self._keys = np.zeros(0, dtype=np.int64)
+        self._columns = np.zeros((n_sum + 2 * n_ext, 0), dtype=np.int64)   # sums; then minima, maxima as
+        self._n_sum, self._n_ext = n_sum, n_ext                              # float64 bits, one row each
+        self._held: list[tuple[np.ndarray, np.ndarray, np.ndarray | None]] = []
+        self._held_rows = 0
 
-    def add(self, keys, sums, ext=None) -> None:
-        keys = np.concatenate([self.keys, keys])
-        sums = np.concatenate([self.sums, sums])
+    def add(self, keys, sums, ext=None, columns=False) -> None:
+        """Rows to add: int64 ``keys`` (n,), int64 ``sums`` (n, n_sum) (or (n_sum, n) with ``columns``) and
+        float ``ext`` (n, n_ext), each row's own minimum and maximum."""
+        self._held.append((keys, sums if columns else sums.T, None if ext is None else np.asarray(ext, float).T))
+        self._held_rows += len(keys)
+        if self._held_rows > max(len(self._keys), MERGE_MIN_ROWS):
+            self._merge()
+
+    def _merge(self) -> None:
+        if not self._held:
+            return
+        keys = np.concatenate([self._keys, *(h[0] for h in self._held)])
         order = np.argsort(keys, kind="stable")
         keys = keys[order]
-        starts = np.flatnonzero(np.r_[True, keys[1:] != keys[:-1]])
-        self.keys = keys[starts]
-        self.sums = np.add.reduceat(sums[order], starts, axis=0)  # int64: exact
-        if ext is not None:
-            mins = np.concatenate([self.mins, ext])[order]
-            maxs = np.concatenate([self.maxs, ext])[order]
-            self.mins = np.minimum.reduceat(mins, starts, axis=0)
-            self.maxs = np.maximum.reduceat(maxs, starts, axis=0)
+        starts = np.flatnonzero(np.r_[True, keys[1:] != keys[:-1]]) if len(keys) else np.zeros(0, np.int64)
+        merged = np.empty((len(self._columns), len(starts)), dtype=np.int64)
+        n, e = self._n_sum, self._n_ext
+        for j in range(n):   # one contiguous row at a time: gathers and reductions stay in cache-friendly order
+            row = np.concatenate([self._columns[j], *(h[1][j] for h in self._held)])
+            merged[j] = np.add.reduceat(np.take(row, order), starts) if len(starts) else row   # int64: exact
+        for j in range(e):
+            for k, reduce in ((n + j, np.minimum), (n + e + j, np.maximum)):
+                row = np.concatenate([self._columns[k].view(np.float64), *(h[2][j] for h in self._held)])
+                merged[k] = (reduce.reduceat(np.take(row, order), starts) if len(starts) else row).view(np.int64)
+        self._keys, self._columns = keys[starts], merged
+        self._held, self._held_rows = [], 0
+
+    @property
+    def keys(self) -> np.ndarray:
+        self._merge()
+        return self._keys
+
+    @property
+    def sums(self) -> np.ndarray:
+        """(m, n_sum) int64 (a view of the column-major store)."""
+        self._merge()
+        return self._columns[:self._n_sum].T
+
+    @property
+    def mins(self) -> np.ndarray:
+        self._merge()
+        return self._columns[self._n_sum:self._n_sum + self._n_ext].view(np.float64).T
+
+    @property
+    def maxs(self) -> np.ndarray:
+        self._merge()
+        return self._columns[self._n_sum + self._n_ext:].view(np.float64).T
 
 
 class VoxelGrid:
-    """Per voxel (cube of ``voxel_m``): mean position (e, n, z), mean colour and count."""
+    """Per voxel (cube of ``voxel_m``): mean position (e, n, z), mean colour and count.
+
+    A point's voxel is ``floor(q / voxel_q)`` per axis, where ``q = rint((p - origin) / QUANTUM_M)`` is the
+    position in whole micrometres that is summed and ``voxel_q = rint(voxel_m / QUANTUM_M)``: membership and
+    sums use the same rounded position (the voxel edge is ``voxel_m`` to 1 um; a point within 0.5 um of an
+    edge goes by its rounded position). Voxel edges lie on multiples of ``voxel_m`` from ``origin_enu``
+    whatever the data, so every chunk, run and drive puts a point in the same voxel. (Open3D's
+    ``voxel_down_sample`` anchors its grid at each cloud's minimum minus half a voxel instead: its count for
+    the same points differs, most on flat ground lying near a voxel edge of one grid and mid-voxel in the
+    other; bench/condense.py measures it.)
+
+    Chunks of up to :data:`CHUNK_POINTS` are reduced on arrival, by counting (``np.bincount`` over the
+    chunk's bounding box, when it is compact, as a drive's consecutive pairs are) or else by sorting; the
+    per-voxel rows are merged by :class:`_SparseSums`.
+    """
 
     def __init__(self, voxel_m: float, origin_enu=(0.0, 0.0, 0.0)):
-        if not (np.isfinite(voxel_m) and voxel_m > 0):
-            raise InputError("must be a positive number of metres", "voxel_m")
+        if not (np.isfinite(voxel_m) and QUANTUM_M <= voxel_m <= 1000.0):
+            raise InputError(f"must be a number of metres between {QUANTUM_M:g} and 1000", "voxel_m")
         self.voxel_m = float(voxel_m)
+        self.voxel_q = int(round(self.voxel_m / QUANTUM_M))
         self.origin_enu = np.asarray(origin_enu, dtype=float).reshape(3)
+        if not np.all(np.isfinite(self.origin_enu)):
+            raise InputError("must be finite numbers", "origin_enu")
         # columns: count, sum of (e, n, z) - origin in um, sum of r, g, b
         self._acc = _SparseSums(7)
 
     def add(self, points_enu: np.ndarray, rgb: np.ndarray) -> None:
         p = _as_points(points_enu)
         c = _as_rgb(rgb, len(p))
-        if not len(p):
-            return
-        rel = p - self.origin_enu
-        keys = _pack(np.floor(rel / self.voxel_m).astype(np.int64))
-        sums = np.column_stack([np.ones(len(p), np.int64), _fixed(rel), c.astype(np.int64)])
-        self._acc.add(keys, sums)
+        for start in range(0, len(p), CHUNK_POINTS):
+            self._acc.add(*self._reduce(p[start:start + CHUNK_POINTS], c[start:start + CHUNK_POINTS]), columns=True)
+
+    def _reduce(self, p: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(sorted unique voxel keys, (7, m) int64 sums) of one chunk.
+
+        The arithmetic is float64 on whole numbers below 2**53 (micrometres, voxel indices < 2**20, residuals),
+        which is exact: ``floor(q / voxel_q)`` of the correctly rounded quotient is the integer quotient,
+        because a remainder's part 1 / voxel_q (>= 1e-9) is far above the spacing of float64 numbers near an
+        index (2**20 * 2**-52).
+        """
+        n = len(p)
+        if not n:
+            return np.zeros(0, np.int64), np.zeros((7, 0), np.int64)
+        q = np.empty((3, n))                                              # one contiguous row per axis
+        if np.any(self.origin_enu):
+            np.subtract(p.T, self.origin_enu[:, None], out=q)
+            q /= QUANTUM_M
+        else:
+            np.divide(p.T, QUANTUM_M, out=q)
+        np.rint(q, out=q)                                                 # whole um from the origin
+        if np.abs(q).max() > 2.0 ** 52:
+            raise InputError("coordinate too far from the grid origin", "points_enu")
+        idx = np.floor(q / self.voxel_q)                                  # voxel index (whole numbers)
+        lo, hi = idx.min(axis=1), idx.max(axis=1)
+        _check_index_range(lo, hi)
+        residual = q - idx * self.voxel_q                                 # um above the voxel's edge
+        lo, extent = lo.astype(np.int64), (hi - lo).astype(np.int64) + 1
+        cells = int(extent[0]) * int(extent[1]) * int(extent[2])
+        if cells > DENSE_CELLS_PER_POINT * n:
+            keys = _pack(idx.T.astype(np.int64))
+            order = np.argsort(keys, kind="stable")
+            keys = keys[order]
+            starts = np.flatnonzero(np.r_[True, keys[1:] != keys[:-1]])
+            sums = np.empty((7, len(starts)), dtype=np.int64)
+            sums[0] = np.diff(np.r_[starts, n])
+            for j in range(3):
+                sums[1 + j] = np.add.reduceat(np.take(q[j].astype(np.int64), order), starts)
+                sums[4 + j] = np.add.reduceat(np.take(c[:, j].astype(np.int64), order), starts)
+            return keys[starts], sums
+        idx -= lo[:, None]
+        linear = ((idx[0] * extent[1] + idx[1]) * extent[2] + idx[2]).astype(np.int64)
+        count = np.bincount(linear, minlength=cells)
+        occupied = np.flatnonzero(count)                                # ascending: ascending keys too
+        m = len(occupied)
+        compact = np.empty(cells, dtype=np.int32 if m < 2 ** 31 else np.int64)
+        compact[occupied] = np.arange(m)
+        slot = compact[linear]
+        voxel = np.stack(np.unravel_index(occupied, tuple(int(e) for e in extent))) + lo[:, None]
+        sums = np.empty((7, m), dtype=np.int64)
+        sums[0] = count[occupied]
+        for j in range(3):  # float64 bincount of integers whose sums stay < 2**53: exact; then the edges back
+            sums[1 + j] = np.bincount(slot, weights=residual[j], minlength=m)
+            sums[1 + j] += sums[0] * (voxel[j] * self.voxel_q)
+        _colour_sums(slot, c, m, int(sums[0].max()), sums[4:7])
+        return _pack(voxel.T), sums
 
     def __len__(self) -> int:
         return len(self._acc.keys)
@@ -133,6 +257,22 @@ class VoxelGrid:
         pos = self.origin_enu + (s[:, 1:4] / count[:, None]) * QUANTUM_M
         rgb = ((2 * s[:, 4:7] + count[:, None]) // (2 * count[:, None])).astype(np.uint8)
         return pos, rgb, count.copy()
+
+
+def _colour_sums(slot: np.ndarray, c: np.ndarray, m: int, most: int, out: np.ndarray) -> None:
+    """Per-slot sums of the uint8 colours ``c`` (n, 3) into ``out`` (3, m) int64.
+
+    Red and green share one float64 bincount when every sum fits in 26 bits (``most``, the largest count of
+    a slot, at most 2**26 / 256 points): red + green * 2**26 then stays below 2**52, exact, and splits back.
+    """
+    if most < (1 << 26) // 256:
+        both = c[:, 0] + c[:, 1] * float(1 << 26)
+        packed = np.bincount(slot, weights=both, minlength=m).astype(np.int64)
+        out[0], out[1] = packed & ((1 << 26) - 1), packed >> 26
+    else:
+        out[0] = np.bincount(slot, weights=c[:, 0], minlength=m)
+        out[1] = np.bincount(slot, weights=c[:, 1], minlength=m)
+    out[2] = np.bincount(slot, weights=c[:, 2], minlength=m)
 
 
 class ElevationGrid:

@@ -273,3 +273,51 @@ def test_plot_views_writes_png(tmp_path):
     p, _ = cloud(250_000)
     out = plot_views(p, false_colour_by_height(p[:, 2]), tmp_path / "views.png", "synthetic field")
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 10_000
+
+
+def test_voxel_grid_counting_and_sorting_paths_agree_bit_for_bit(monkeypatch):
+    """A compact chunk is reduced by counting, a sparse one by sorting; small chunks and early merges (the
+    module's limits made tiny) give the same voxels, sums and colours, equal to a plain np.unique reference
+    on the micrometre positions."""
+    from mri3d.terrain import grid
+
+    rng = np.random.default_rng(8)
+    compact = rng.uniform(0, 3, (4000, 3))
+    sparse = rng.uniform(-20, 20, (300, 3))              # a few far points: a sparse bounding box
+    p = np.vstack([compact, sparse, compact[:500] + 0.013])
+    c = rng.integers(0, 256, (len(p), 3), dtype=np.uint8)
+    results = []
+    for dense, chunk, merge in ((10 ** 9, 10 ** 9, 10 ** 9), (0, 10 ** 9, 10 ** 9), (10 ** 9, 777, 100),
+                                (0, 613, 50), (8, 1000, 1000)):
+        monkeypatch.setattr(grid, "DENSE_CELLS_PER_POINT", dense)
+        monkeypatch.setattr(grid, "CHUNK_POINTS", chunk)
+        monkeypatch.setattr(grid, "MERGE_MIN_ROWS", merge)
+        g = VoxelGrid(0.25, origin_enu=(1.5, -2.0, 0.7))
+        for part in np.array_split(np.arange(len(p)), 3):
+            g.add(p[part], c[part])
+        results.append(g.points())
+    for other in results[1:]:
+        for x, y in zip(results[0], other):
+            assert x.dtype == y.dtype and np.array_equal(x, y)
+    q = np.rint((p - (1.5, -2.0, 0.7)) / 1e-6).astype(np.int64)
+    keys, inverse, counts = np.unique(q // 250000, axis=0, return_inverse=True, return_counts=True)
+    sums = np.zeros((len(keys), 3), np.int64)
+    np.add.at(sums, inverse.ravel(), q)
+    pos, rgb, count = results[0]
+    assert np.array_equal(count, counts)                  # key order: lexicographic (e, n, up) both ways
+    np.testing.assert_array_equal(pos, (1.5, -2.0, 0.7) + sums / counts[:, None] * 1e-6)
+
+
+def test_voxel_colours_exact_when_one_voxel_holds_very_many_points():
+    """Past 2**18 points in one voxel red and green are no longer summed together (their sum would need more
+    than 26 bits each): both ways the mean colour is the integer mean, rounded half up."""
+    rng = np.random.default_rng(4)
+    for n in (1000, 300_000):
+        p = rng.uniform(0.0, 0.09, (n, 3))
+        c = rng.integers(0, 256, (n, 3), dtype=np.uint8)
+        g = VoxelGrid(0.1)
+        g.add(p, c)
+        _, rgb, count = g.points()
+        sums = c.astype(np.int64).sum(axis=0)
+        assert count.tolist() == [n]
+        assert rgb[0].tolist() == ((2 * sums + n) // (2 * n)).tolist()
