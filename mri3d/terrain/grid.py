@@ -33,11 +33,11 @@ _HALF = 1 << (_BITS - 1)
 _MASK = (1 << _BITS) - 1
 
 
-def _as_points(points, field="points_enu") -> np.ndarray:
+def _as_points(points, field="points_enu", finite_checked_later=False) -> np.ndarray:
     p = np.asarray(points, dtype=float)
     if p.ndim != 2 or p.shape[1] != 3:
         raise InputError(f"must be an (N, 3) array, got shape {p.shape}", field)
-    if not np.all(np.isfinite(p)):
+    if not finite_checked_later and not np.all(np.isfinite(p)):
         raise InputError("must be finite numbers", field)
     return p
 
@@ -188,10 +188,13 @@ class VoxelGrid:
         self._acc = _SparseSums(7)
 
     def add(self, points_enu: np.ndarray, rgb: np.ndarray) -> None:
-        p = _as_points(points_enu)
+        """Add (N, 3) ENU points (m) with their (N, 3) uint8 colours; refused whole if any is not finite."""
+        p = _as_points(points_enu, finite_checked_later=True)
         c = _as_rgb(rgb, len(p))
-        for start in range(0, len(p), CHUNK_POINTS):
-            self._acc.add(*self._reduce(p[start:start + CHUNK_POINTS], c[start:start + CHUNK_POINTS]), columns=True)
+        reduced = [self._reduce(p[start:start + CHUNK_POINTS], c[start:start + CHUNK_POINTS])
+                   for start in range(0, len(p), CHUNK_POINTS)]   # all checked before any is added
+        for keys, sums in reduced:
+            self._acc.add(keys, sums, columns=True)
 
     def _reduce(self, p: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(sorted unique voxel keys, (7, m) int64 sums) of one chunk.
@@ -211,12 +214,14 @@ class VoxelGrid:
         else:
             np.divide(p.T, QUANTUM_M, out=q)
         np.rint(q, out=q)                                                 # whole um from the origin
-        if np.abs(q).max() > 2.0 ** 52:
-            raise InputError("coordinate too far from the grid origin", "points_enu")
-        idx = np.floor(q / self.voxel_q)                                  # voxel index (whole numbers)
+        idx = np.divide(q, self.voxel_q)
+        np.floor(idx, out=idx)                                            # voxel index (whole numbers)
         lo, hi = idx.min(axis=1), idx.max(axis=1)
-        _check_index_range(lo, hi)
-        residual = q - idx * self.voxel_q                                 # um above the voxel's edge
+        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):    # NaN and inf reach the extremes
+            raise InputError("must be finite numbers", "points_enu")
+        _check_index_range(lo, hi)   # and so |q| < 2**20 * voxel_q <= 2**50: every number here is exact
+        residual = np.multiply(idx, self.voxel_q)
+        np.subtract(q, residual, out=residual)                            # um above the voxel's edge
         lo, extent = lo.astype(np.int64), (hi - lo).astype(np.int64) + 1
         cells = int(extent[0]) * int(extent[1]) * int(extent[2])
         if cells > DENSE_CELLS_PER_POINT * n:

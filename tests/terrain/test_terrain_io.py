@@ -321,3 +321,18 @@ def test_voxel_colours_exact_when_one_voxel_holds_very_many_points():
         sums = c.astype(np.int64).sum(axis=0)
         assert count.tolist() == [n]
         assert rgb[0].tolist() == ((2 * sums + n) // (2 * n)).tolist()
+
+
+def test_voxel_grid_refuses_a_bad_point_in_a_late_chunk_and_keeps_what_it_had(monkeypatch):
+    from mri3d.terrain import grid
+
+    monkeypatch.setattr(grid, "CHUNK_POINTS", 100)
+    g = VoxelGrid(0.5)
+    g.add(np.zeros((5, 3)), np.zeros((5, 3), np.uint8))
+    for bad in (np.nan, np.inf, 1e12):
+        p = np.random.default_rng(0).uniform(0, 10, (450, 3))
+        p[420, 1] = bad
+        with pytest.raises(InputError):
+            g.add(p, np.zeros((450, 3), np.uint8))
+    _, _, count = g.points()
+    assert count.tolist() == [5]
