@@ -126,9 +126,11 @@ def pair_points(store: Store, pair: dict, options: TerrainOptions) -> tuple[np.n
 
     left, right = load_camera(store, pair["left_image_id"]), load_camera(store, pair["right_image_id"])
     rect: PairRectification = pair_rectification(left, right)
-    colour = cv2.imread(left.path, cv2.IMREAD_COLOR)
-    gray_l = cv2.imread(left.path, cv2.IMREAD_GRAYSCALE)
+    colour = cv2.imread(left.path, cv2.IMREAD_COLOR)                # decoded once: grey from the colour
     gray_r = cv2.imread(right.path, cv2.IMREAD_GRAYSCALE)
+    if colour is None or gray_r is None:
+        raise StorageError(f"the image files of pair {pair['pair_id']} cannot be read")
+    gray_l = cv2.cvtColor(colour, cv2.COLOR_BGR2GRAY)
     L, R = rect.rectify_image("left", gray_l), rect.rectify_image("right", gray_r)
     C = rect.rectify_image("left", colour)
     cx_offset = float(rect.K_right[0, 2] - rect.K_left[0, 2]) if rect.identity else 0.0

@@ -10,9 +10,10 @@ Matching: OpenCV ``StereoSGBM`` (``MODE_SGBM_3WAY``, P1 = 8 c bs^2, P2 = 32 c bs
 channels), its own left-right check disabled (``disp12MaxDiff = -1``), then, each step counted in
 ``stats``:
 
-1. the matcher's uniqueness test (``uniquenessRatio``, 10 %): ``dropped_uniqueness`` counts the
-   pixels a second run of the same matcher with ratio 0 (``matcher_valid``) keeps and this one
-   does not (the two runs are not strictly nested: ``after_uniqueness`` is the count kept);
+1. the matcher's uniqueness test (``uniquenessRatio``, 10 %): ``after_uniqueness`` is the count kept.
+   With ``count_uniqueness=True`` a second run of the same matcher with ratio 0 (``matcher_valid``)
+   gives ``dropped_uniqueness``, the pixels it keeps and this one does not (the two runs are not
+   strictly nested); off by default, as it costs a third SGBM run (both are None then);
 2. speckle removal (``cv2.filterSpeckles``: blobs under ``speckle_window`` px that differ by more
    than ``speckle_range`` px from their surround);
 3. a left-right consistency check: the right disparity comes from
@@ -20,12 +21,12 @@ channels), its own left-right check disabled (``disp12MaxDiff = -1``), then, eac
    dropped where ``|d_L(u, v) - d_R(u - d_L, v)| > lr_check_px`` (``d_R`` taken positive; the
    right pixel rounded to the nearest column) or where the right disparity is invalid.
 
-The images are padded on both sides by ``min_disparity + num_disparities`` columns (edge
-replication) before matching, so that the left border band of the left disparity and the right
-border band of the right disparity (where OpenCV returns nothing) get estimates too; without the
-right padding the left-right check would drop every left pixel whose conjugate lies in the right
-image's last ``num_disparities`` columns. Pixels whose conjugate falls into the padding are mostly
-removed by the left-right check.
+The images are padded by ``min_disparity + num_disparities`` columns (edge replication) before
+matching, so that the left border band of the left disparity and the right border band of the right
+disparity (where OpenCV returns nothing) get estimates too: on the left for the left matcher, on the
+right for the right matcher (``wls`` gets both maps widened to one size with invalid columns); without the right matcher's padding the left-right check would drop every left pixel whose
+conjugate lies in the right image's last ``num_disparities`` columns. A left pixel whose conjugate
+falls left of the right image is dropped by the left-right check.
 
 ``wls=True`` runs ``cv2.ximgproc.createDisparityWLSFilter`` (lambda 2000, sigma_color 1.0; the
 OpenCV sample's 8000 / 1.5 smooths more and is worse on Motorcycle) on the raw left and right
@@ -82,7 +83,7 @@ def dense_disparity(left_rect, right_rect, min_disparity: int = 0, num_dispariti
                     block_size: int = 5, lr_check_px: float = 1.0, wls: bool = False,
                     cx_offset_px: float = 0.0, uniqueness_ratio: int = 10, speckle_window: int = 100,
                     speckle_range_px: float = 2.0, wls_lambda: float = 2000.0,
-                    wls_sigma: float = 1.0, wls_fill: bool = False) -> DenseResult:
+                    wls_sigma: float = 1.0, wls_fill: bool = False, count_uniqueness: bool = False) -> DenseResult:
     """Left disparity (px, NaN where invalid) of a rectified pair by SGBM + uniqueness + speckles + LR check.
 
     ``lr_check_px=None`` (or inf) switches the left-right check off. ``cx_offset_px`` is not used in
@@ -100,26 +101,29 @@ def dense_disparity(left_rect, right_rect, min_disparity: int = 0, num_dispariti
     H, W = left.shape[:2]
     channels = 1 if left.ndim == 2 else 3
     pad = max(0, min_disparity + num_disparities)
-    border = [(0, 0), (pad, pad)] + ([(0, 0)] if left.ndim == 3 else [])
-    left_p = np.pad(left, border, mode="edge")
-    right_p = np.pad(right, border, mode="edge")
 
-    raw_matcher = _matcher(min_disparity, num_disparities, block_size, channels, 0)
+    def padded(image, before: int, after: int):
+        return np.pad(image, [(0, 0), (before, after)] + ([(0, 0)] if image.ndim == 3 else []), mode="edge")
+
+    left_p, right_p = padded(left, pad, 0), padded(right, pad, 0)
+
     matcher = _matcher(min_disparity, num_disparities, block_size, channels, uniqueness_ratio)
     invalid16 = (min_disparity - 1) * 16
-    d_raw = raw_matcher.compute(left_p, right_p)[:, pad:pad + W]
     d16 = matcher.compute(left_p, right_p)
-    d16_left = d16.copy()  # before speckle removal, for WLS
-    ok_raw = d_raw > invalid16
+    d16_left = d16.copy() if wls else None  # before speckle removal, for WLS
     ok_uniq = d16[:, pad:pad + W] > invalid16
+    ok_raw = None
+    if count_uniqueness:
+        d_raw = _matcher(min_disparity, num_disparities, block_size, channels, 0).compute(left_p, right_p)
+        ok_raw = d_raw[:, pad:pad + W] > invalid16
     if speckle_window > 0:
         cv2.filterSpeckles(d16, invalid16, speckle_window, round(speckle_range_px * 16))
     d_left = d16[:, pad:pad + W]
     ok_speckle = d_left > invalid16
 
     valid = ok_speckle.copy()
-    stats = {"pixels": H * W, "matcher_valid": int(ok_raw.sum()),
-             "dropped_uniqueness": int((ok_raw & ~ok_uniq).sum()),
+    stats = {"pixels": H * W, "matcher_valid": None if ok_raw is None else int(ok_raw.sum()),
+             "dropped_uniqueness": None if ok_raw is None else int((ok_raw & ~ok_uniq).sum()),
              "after_uniqueness": int(ok_uniq.sum()),
              "dropped_speckle": int((ok_uniq & ~ok_speckle).sum()),
              "dropped_lr_check": 0, "lr_check_px": lr_check_px, "wls": bool(wls),
@@ -130,22 +134,28 @@ def dense_disparity(left_rect, right_rect, min_disparity: int = 0, num_dispariti
     need_right = wls or (lr_check_px is not None and np.isfinite(lr_check_px))
     if need_right:
         right_matcher = cv2.ximgproc.createRightMatcher(matcher)
-        dr16 = right_matcher.compute(right_p, left_p)  # negative disparities of the right view
+        dr16 = right_matcher.compute(padded(right, 0, pad), padded(left, 0, pad))  # right column u_r at u_r
     if lr_check_px is not None and np.isfinite(lr_check_px):
         dr = -dr16.astype(np.float32) / 16.0  # positive: right (u_r, v) <-> left (u_r + d_R, v)
         dr_ok = dr16 > (right_matcher.getMinDisparity() - 1) * 16
-        vv, uu = np.nonzero(valid)
-        ur = np.rint(uu + pad - disp[vv, uu]).astype(int)
-        inside = (ur >= 0) & (ur < W + 2 * pad)
-        urc = np.clip(ur, 0, W + 2 * pad - 1)
-        good = inside & dr_ok[vv, urc] & (np.abs(disp[vv, uu] - dr[vv, urc]) <= lr_check_px)
-        stats["dropped_lr_check"] = int((~good).sum())
-        valid[vv[~good], uu[~good]] = False
+        u = np.arange(W, dtype=np.float32)[None, :]           # every pixel at once; only valid ones count
+        ur = np.rint(u - disp).astype(np.int64)
+        urc = np.clip(ur, 0, dr16.shape[1] - 1)
+        good = ((ur >= 0) & (ur < dr16.shape[1])                 # not left of the right image
+                & np.take_along_axis(dr_ok, urc, axis=1)
+                & (np.abs(disp - np.take_along_axis(dr, urc, axis=1)) <= lr_check_px))
+        stats["dropped_lr_check"] = int((valid & ~good).sum())
+        valid &= good
     if wls:
         wls_filter = cv2.ximgproc.createDisparityWLSFilter(matcher)
         wls_filter.setLambda(wls_lambda)
         wls_filter.setSigmaColor(wls_sigma)
-        filtered = wls_filter.filter(d16_left, left_p, disparity_map_right=dr16)[:, pad:pad + W]
+        # the filter takes both maps and the guide at one size: each map widened by the other's padding
+        invalid = np.int16(invalid16)
+        d_l = np.pad(d16_left, [(0, 0), (0, pad)], constant_values=invalid)
+        d_r = np.pad(dr16, [(0, 0), (pad, 0)], constant_values=invalid)
+        guide = padded(left, pad, pad)
+        filtered = wls_filter.filter(d_l, guide, disparity_map_right=d_r)[:, pad:pad + W]
         disp = filtered.astype(np.float32) / 16.0
         stats["wls_dense_fraction"] = float((filtered > invalid16).mean())
         if wls_fill:

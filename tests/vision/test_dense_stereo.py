@@ -53,7 +53,7 @@ def moto():
 @pytest.fixture(scope="module")
 def moto_results(moto):
     left, right, *_ = moto
-    return {"plain": dense_disparity(left, right, num_disparities=80),
+    return {"plain": dense_disparity(left, right, num_disparities=80, count_uniqueness=True),
             "wls": dense_disparity(left, right, num_disparities=80, wls=True),
             "nolr": dense_disparity(left, right, num_disparities=80, lr_check_px=None)}
 
@@ -69,6 +69,14 @@ def test_result_shape_and_stats(moto, moto_results):
     assert s["dropped_uniqueness"] > 0 and s["dropped_speckle"] > 0 and s["dropped_lr_check"] > 0
     assert s["after_uniqueness"] - s["dropped_speckle"] - s["dropped_lr_check"] == s["valid"]
     assert abs(s["matcher_valid"] - s["dropped_uniqueness"] - s["after_uniqueness"]) < 0.01 * s["pixels"]
+
+
+def test_the_uniqueness_count_costs_a_run_but_changes_nothing(moto, moto_results):
+    """Without count_uniqueness (the default: no third SGBM run) the disparity is the same, the count None."""
+    left, right, *_ = moto
+    r = dense_disparity(left, right, num_disparities=80)
+    assert r.stats["dropped_uniqueness"] is None and r.stats["matcher_valid"] is None
+    np.testing.assert_array_equal(r.disparity_px, moto_results["plain"].disparity_px)
 
 
 def test_motorcycle_accuracy_without_wls(moto, moto_results):
