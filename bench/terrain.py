@@ -125,7 +125,8 @@ def sgbm_floor(work: Path, rounds: int = 5) -> dict:
         valid = sum(r["valid"] for r in report["per_pair"])
         out[name] = {"pairs": len(used), "rounds": rounds, "points_written": report["points_written"],
                      "build_valid_disparities": valid, "floor_valid_disparities": floor_valid,
-                     "build_cpu_s_median": float(np.median(build_cpu)), "floor_cpu_s_median": float(np.median(floor_cpu)),
+                     "build_cpu_s_median": float(np.median(build_cpu)),
+                     "floor_cpu_s_median": float(np.median(floor_cpu)),
                      "cpu_ratio_build_to_floor": float(np.median(build_cpu) / np.median(floor_cpu)),
                      "build_wall_s_median": float(np.median(build_wall)),
                      "floor_wall_s_median": float(np.median(floor_wall)),

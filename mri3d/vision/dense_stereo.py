@@ -24,9 +24,10 @@ channels), its own left-right check disabled (``disp12MaxDiff = -1``), then, eac
 The images are padded by ``min_disparity + num_disparities`` columns (edge replication) before
 matching, so that the left border band of the left disparity and the right border band of the right
 disparity (where OpenCV returns nothing) get estimates too: on the left for the left matcher, on the
-right for the right matcher (``wls`` gets both maps widened to one size with invalid columns); without the right matcher's padding the left-right check would drop every left pixel whose
-conjugate lies in the right image's last ``num_disparities`` columns. A left pixel whose conjugate
-falls left of the right image is dropped by the left-right check.
+right for the right matcher (``wls`` gets both maps widened to one size with invalid columns);
+without the right matcher's padding the left-right check would drop every left pixel whose conjugate
+lies in the right image's last ``num_disparities`` columns. A left pixel whose conjugate falls left of
+the right image is dropped by the left-right check.
 
 ``wls=True`` runs ``cv2.ximgproc.createDisparityWLSFilter`` (lambda 2000, sigma_color 1.0; the
 OpenCV sample's 8000 / 1.5 smooths more and is worse on Motorcycle) on the raw left and right
