@@ -46,6 +46,12 @@ def vectors(db: Database, vocabulary: str, image_ids=None) -> tuple[np.ndarray, 
     return vectors_from_rows(list(db.query(sql + " ORDER BY image_id", args)))
 
 
+def vector_ids(db: Database, vocabulary: str) -> np.ndarray:
+    """Ids (M,) int64 of the images with a vector of ``vocabulary``, ascending."""
+    return np.array([r["image_id"] for r in db.query(
+        "SELECT image_id FROM retrieval WHERE vocabulary = ? ORDER BY image_id", [vocabulary])], np.int64)
+
+
 def generation(db: Database) -> tuple:
     """Changes whenever retrieval rows are added or removed (for caches)."""
     row = next(iter(db.query("SELECT count(*) AS n, max(image_id) AS m, total(dim) AS d FROM retrieval")))

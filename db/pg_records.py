@@ -458,6 +458,11 @@ def vectors(conn, vocabulary: str, image_ids=None):
     return vectors_from_rows(_all(conn, sql + " ORDER BY image_id", args))
 
 
+def vector_ids(conn, vocabulary: str) -> np.ndarray:
+    return np.array([r["image_id"] for r in _all(conn, "SELECT image_id FROM retrieval WHERE vocabulary = %s "
+                                                        "ORDER BY image_id", [vocabulary])], np.int64)
+
+
 def generation(conn) -> tuple:
     row = _one(conn, "SELECT count(*) AS n, max(image_id) AS m, COALESCE(sum(dim), 0)::float8 AS d FROM retrieval")
     return int(row["n"]), row["m"], row["d"]

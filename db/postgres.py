@@ -241,6 +241,9 @@ class _PgReads:
     def retrieval_vectors(self, vocabulary: str, image_ids=None):
         return rec.vectors(self._conn, vocabulary, image_ids)
 
+    def retrieval_ids(self, vocabulary: str) -> np.ndarray:
+        return rec.vector_ids(self._conn, vocabulary)
+
     def retrieval_generation(self) -> tuple:
         return rec.generation(self._conn)
 

@@ -235,6 +235,10 @@ class _Reads:
         only among ``image_ids``; (0,) and (0, 0) when there are none."""
         return landmarks.vectors(self._db, vocabulary, image_ids)
 
+    def retrieval_ids(self, vocabulary: str) -> np.ndarray:
+        """Ids (M,) int64 of the images with a retrieval vector of ``vocabulary``, ascending."""
+        return landmarks.vector_ids(self._db, vocabulary)
+
     def retrieval_generation(self) -> tuple:
         """A value that changes whenever retrieval vectors are added or removed (for caches)."""
         return landmarks.generation(self._db)

@@ -61,7 +61,17 @@ def ingest_kitti(drive_dir, db_path, gray, geoid_grid, height_datum, project, ma
     with open_store(db_path, create=True) as store:
         report = run_ingest(store, source, project, Gates(max_gap_s=max_gap_s), progress=not as_json,
                             features=features)
+        _save_retrieval_index(store, features)
     _print_report(report, as_json)
+
+
+def _save_retrieval_index(store, features: bool) -> None:
+    """Bring the relocalisation index saved beside the database up to date, so that a server started next
+    answers its first relocalisation without decoding every vector (mri3d.relocalize.retrieval)."""
+    if features:
+        from mri3d.relocalize.retrieval import index_for
+
+        index_for(store)
 
 
 @ingest.command("manifest")
@@ -85,6 +95,7 @@ def ingest_manifest(manifest_file, db_path, geoid_grid, project, max_gap_s, feat
     with open_store(db_path, create=True) as store:
         report = run_ingest(store, source, project, Gates(max_gap_s=max_gap_s), progress=not as_json,
                             features=features)
+        _save_retrieval_index(store, features)
     _print_report(report, as_json)
 
 

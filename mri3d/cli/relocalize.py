@@ -20,9 +20,11 @@ def index_command(db_path, progress):
     """Add SIFT features, 3D landmarks and retrieval vectors to every stored image that lacks them
     (ingest stores them already; this brings older databases up to date)."""
     from mri3d.relocalize.index import index_images
+    from mri3d.relocalize.retrieval import index_for
 
     with open_store(db_path) as store:
         done = index_images(store, progress=progress)
+        index_for(store)  # and the index saved beside the database (mri3d.relocalize.retrieval)
     click.echo(f"indexed: features for {done['features']} images, landmarks for {done['landmarks']}, "
                f"retrieval vectors for {done['vectors']}")
 

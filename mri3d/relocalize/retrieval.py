@@ -13,11 +13,19 @@ stored with each vector, so vectors of another vocabulary are never mixed.
 
 ``RetrievalIndex`` holds every stored vector in a FAISS ``IndexIDMap2(IndexFlatIP)``
 keyed by image id (exact search; 32 KB per image) and is cached per database until rows
-are added.
+are added. It is also kept on disk beside the image files (``<images_dir>/retrieval/``,
+written whole to a temporary name and renamed): a new process (a restarted server, a
+command) reads it instead of decoding every vector from the database, adds the vectors
+stored since, and rewrites it; it is rebuilt from the database when a vector it holds is
+gone, when its ids or first and last vectors disagree with the database, or when it cannot
+be read. ``mri3d ingest`` and ``mri3d index`` bring it up to date when they finish.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
+import os
 import threading
 from functools import lru_cache
 from pathlib import Path
@@ -72,6 +80,13 @@ class RetrievalIndex:
             self.index.add_with_ids(np.ascontiguousarray(vectors, np.float32), np.asarray(image_ids, np.int64))
         self.size = int(len(image_ids))
 
+    @classmethod
+    def of(cls, mapped: faiss.IndexIDMap2) -> RetrievalIndex:
+        """The index around an existing FAISS ``IndexIDMap2`` (one read from disk)."""
+        index = cls.__new__(cls)
+        index.index, index.size = mapped, int(mapped.ntotal)
+        return index
+
     def search(self, vector: np.ndarray, k: int, allowed_ids=None) -> list[tuple[int, float]]:
         """Up to k (image id, cosine) best first; only ``allowed_ids`` when given."""
         if self.size == 0:
@@ -92,18 +107,88 @@ class RetrievalIndex:
 
 _cache: dict[str, tuple[tuple, RetrievalIndex]] = {}
 _lock = threading.Lock()
+SAVED_FOLDER = "retrieval"
 
 
 def index_for(store) -> RetrievalIndex:
-    """The database's retrieval index, rebuilt only when vectors were added or removed."""
+    """The database's retrieval index: cached per process until vectors are added or removed, read from its
+    saved copy (and brought up to date) when this process has none."""
     key = store.location  # the SQLite file or the PostgreSQL URL: one index per database and process
     gen = store.retrieval_generation()
     with _lock:
         hit = _cache.get(key)
         if hit is not None and hit[0] == gen:
             return hit[1]
-    ids, vecs = store.retrieval_vectors(VOCABULARY_NAME)
-    index = RetrievalIndex(ids, vecs)
+    index = _saved_or_built(store)
     with _lock:
         _cache[key] = (gen, index)
     return index
+
+
+def saved_paths(store) -> tuple[Path, Path]:
+    """(FAISS index, its JSON description) kept beside the database's image files."""
+    folder = Path(store.images_dir) / SAVED_FOLDER
+    return folder / f"{VOCABULARY_NAME}.faiss", folder / f"{VOCABULARY_NAME}.json"
+
+
+def _digest(ids: np.ndarray) -> str:
+    return hashlib.sha256(np.ascontiguousarray(ids, np.int64).tobytes()).hexdigest()
+
+
+def _saved_or_built(store) -> RetrievalIndex:
+    ids = store.retrieval_ids(VOCABULARY_NAME)
+    index = _read_saved(store, ids)
+    if index is not None and index.size == len(ids):
+        return index
+    if index is None:
+        index = RetrievalIndex(*store.retrieval_vectors(VOCABULARY_NAME))
+    else:  # the saved one holds a subset of today's ids: add the others
+        new = np.setdiff1d(ids, faiss.vector_to_array(index.index.id_map))
+        new_ids, vectors = store.retrieval_vectors(VOCABULARY_NAME, new)
+        index.index.add_with_ids(np.ascontiguousarray(vectors, np.float32), new_ids)
+        index.size += len(new_ids)
+    _write_saved(store, index)
+    return index
+
+
+def _read_saved(store, ids: np.ndarray) -> RetrievalIndex | None:
+    """The saved index if it is whole and agrees with the database (its ids a subset of ``ids``, its first
+    and last vectors equal to the stored ones), else None."""
+    index_path, meta_path = saved_paths(store)
+    try:
+        meta = json.loads(meta_path.read_text())
+        mapped = faiss.read_index(str(index_path))  # the subclass written (this wrapper owns the index)
+    except (OSError, ValueError, RuntimeError):
+        return None
+    try:
+        saved_ids = faiss.vector_to_array(mapped.id_map)
+        if (meta.get("vocabulary") != VOCABULARY_NAME or meta.get("ids_sha256") != _digest(saved_ids)
+                or not np.isin(saved_ids, ids).all() or not isinstance(mapped, faiss.IndexIDMap2)):
+            return None
+        if len(saved_ids):
+            probe = np.unique(saved_ids[[0, -1]])
+            stored_ids, stored = store.retrieval_vectors(VOCABULARY_NAME, probe)
+            if stored.shape[1] != mapped.d or not all(
+                    np.array_equal(mapped.reconstruct(int(i)), v) for i, v in zip(stored_ids, stored)):
+                return None
+    except (RuntimeError, AttributeError, IndexError):
+        return None
+    return RetrievalIndex.of(mapped)
+
+
+def _write_saved(store, index: RetrievalIndex) -> None:
+    """Write the index and its description whole (temporary names, then renamed); a folder that cannot be
+    written leaves the process with its in-memory index only."""
+    index_path, meta_path = saved_paths(store)
+    ids = faiss.vector_to_array(index.index.id_map)
+    tag = f".tmp-{os.getpid()}-{threading.get_ident()}"
+    try:
+        index_path.parent.mkdir(parents=True, exist_ok=True)
+        faiss.write_index(index.index, str(index_path) + tag)
+        os.replace(str(index_path) + tag, index_path)
+        Path(str(meta_path) + tag).write_text(json.dumps(
+            {"vocabulary": VOCABULARY_NAME, "images": int(len(ids)), "ids_sha256": _digest(ids)}) + "\n")
+        os.replace(str(meta_path) + tag, meta_path)
+    except (OSError, RuntimeError):
+        for leftover in (Path(str(index_path) + tag), Path(str(meta_path) + tag)):
+            leftover.unlink(missing_ok=True)

@@ -128,6 +128,7 @@ def test_every_read_returns_plain_types(store):
         "get_landmarks": store.get_landmarks(left),
         "retrieval_vectors": store.retrieval_vectors(VOCABULARY_NAME),
         "retrieval_generation": store.retrieval_generation(),
+        "retrieval_ids": store.retrieval_ids(VOCABULARY_NAME),
     }
     public = {n for n in vars(_Reads) if not n.startswith("_") and callable(getattr(_Reads, n))}
     assert public == set(calls), f"reads not covered here: {public - set(calls)}"
@@ -135,6 +136,7 @@ def test_every_read_returns_plain_types(store):
         assert_plain(value, name)
 
     assert calls["get_images"] == [calls["get_image"], store.get_image(right)]
+    assert calls["retrieval_ids"].tolist() == calls["retrieval_vectors"][0].tolist()
     assert calls["counts"]["pair"] == 10 and calls["counts"]["image"] == 20
     assert calls["pair_count"] == 10 and calls["drive_project_id"] == drive["project_id"]
     assert calls["find_drive"] == drive and calls["drive_names"] == [drive["name"]]

@@ -1,0 +1,120 @@
+"""The relocalisation index kept beside the database (issue 16): a new process reads it instead of decoding
+every vector, adds what was stored since, and rebuilds it when it disagrees with the database.
+
+The database is the 10 bundled Karlsruhe pairs, ingested first 6 then all 10; "a new process" is an empty
+in-memory cache. The reads of vectors from the database are counted to show what was (not) decoded.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from conftest import KARLSRUHE_MANIFEST
+
+from mri3d.db.store import Store
+from mri3d.ingest.drive import ingest
+from mri3d.ingest.manifest import load_manifest
+from mri3d.relocalize import retrieval
+from mri3d.relocalize.retrieval import VOCABULARY_NAME, RetrievalIndex, index_for, saved_paths
+
+
+def _manifest(tmp_path, pairs: int):
+    """The bundled manifest's first ``pairs`` pairs, its image paths made absolute, in tmp_path."""
+    m, here = json.loads(KARLSRUHE_MANIFEST.read_text()), KARLSRUHE_MANIFEST.parent
+    m["pairs"] = [{**p, "left": str(here / p["left"]), "right": str(here / p["right"])} for p in m["pairs"][:pairs]]
+    m["trajectory"]["path"] = str(here / m["trajectory"]["path"])
+    m["trajectory"]["geoid_grid"] = str((here / m["trajectory"]["geoid_grid"]).resolve())
+    path = tmp_path / f"manifest_{pairs}.json"
+    path.write_text(json.dumps(m))
+    return path
+
+
+@pytest.fixture
+def store(tmp_path):
+    with Store(tmp_path / "k.sqlite") as s:
+        ingest(s, load_manifest(_manifest(tmp_path, 6)))
+        yield s
+
+
+def _counting(monkeypatch, store) -> list:
+    """Record the image ids of every retrieval_vectors call (None: all of them)."""
+    calls, real = [], store.retrieval_vectors
+
+    def spy(vocabulary, image_ids=None):
+        calls.append(None if image_ids is None else sorted(int(i) for i in image_ids))
+        return real(vocabulary, image_ids)
+
+    monkeypatch.setattr(store, "retrieval_vectors", spy)
+    return calls
+
+
+def _restart():
+    retrieval._cache.clear()
+
+
+def _same_answers(a: RetrievalIndex, b: RetrievalIndex, store) -> None:
+    ids, vectors = store.retrieval_vectors(VOCABULARY_NAME)
+    assert a.size == b.size == len(ids)
+    for v in vectors:
+        assert a.search(v, 5) == b.search(v, 5)
+
+
+def test_a_restart_reads_the_saved_index_and_decodes_no_vector(store, monkeypatch):
+    _restart()
+    built = index_for(store)                       # first process: built from the database, and saved
+    index_path, meta_path = saved_paths(store)
+    assert index_path.is_file() and json.loads(meta_path.read_text())["images"] == 12
+    _restart()
+    calls = _counting(monkeypatch, store)
+    loaded = index_for(store)
+    assert calls == [sorted({int(i) for i in store.retrieval_ids(VOCABULARY_NAME)[[0, -1]]})]  # 2 probe rows
+    monkeypatch.undo()
+    _same_answers(loaded, built, store)
+
+
+def test_vectors_stored_since_are_added_not_rebuilt(store, tmp_path, monkeypatch):
+    _restart()
+    index_for(store)                                # saved with the first 6 pairs
+    before = set(store.retrieval_ids(VOCABULARY_NAME).tolist())
+    ingest(store, load_manifest(_manifest(tmp_path, 10)))   # 4 more pairs
+    new = sorted(set(store.retrieval_ids(VOCABULARY_NAME).tolist()) - before)
+    assert len(new) == 8
+    _restart()
+    calls = _counting(monkeypatch, store)
+    updated = index_for(store)
+    assert None not in calls and new in calls      # only the new vectors (and the 2 probes) were read
+    monkeypatch.undo()
+    _same_answers(updated, RetrievalIndex(*store.retrieval_vectors(VOCABULARY_NAME)), store)
+    assert json.loads(saved_paths(store)[1].read_text())["images"] == 20   # and the saved copy updated
+
+
+@pytest.mark.parametrize("damage", ["truncated file", "vector removed", "vector changed", "other vocabulary"])
+def test_a_saved_index_that_disagrees_with_the_database_is_rebuilt(store, monkeypatch, damage):
+    _restart()
+    index_for(store)
+    index_path, meta_path = saved_paths(store)
+    ids = store.retrieval_ids(VOCABULARY_NAME)
+    if damage == "truncated file":
+        index_path.write_bytes(index_path.read_bytes()[:1000])
+    elif damage == "vector removed":
+        store._db.execute("DELETE FROM retrieval WHERE image_id = ?", [int(ids[3])])
+        store._db.conn.commit()
+    elif damage == "vector changed":
+        _, vectors = store.retrieval_vectors(VOCABULARY_NAME, [int(ids[-1])])
+        with store.write() as tx:
+            tx.put_vector(int(ids[-1]), VOCABULARY_NAME, -vectors[0])
+    else:
+        meta = json.loads(meta_path.read_text())
+        meta_path.write_text(json.dumps({**meta, "vocabulary": "another"}))
+    _restart()
+    calls = _counting(monkeypatch, store)
+    rebuilt = index_for(store)
+    assert None in calls                            # every vector read again
+    monkeypatch.undo()
+    _same_answers(rebuilt, RetrievalIndex(*store.retrieval_vectors(VOCABULARY_NAME)), store)
+    _restart()
+    calls = _counting(monkeypatch, store)
+    index_for(store)                                # and the rewritten copy is good again
+    assert None not in calls
