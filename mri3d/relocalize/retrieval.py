@@ -126,9 +126,11 @@ def index_for(store) -> RetrievalIndex:
 
 
 def saved_paths(store) -> tuple[Path, Path]:
-    """(FAISS index, its JSON description) kept beside the database's image files."""
+    """(FAISS index, its JSON description) kept beside the database's image files, named by the database's
+    location too (two databases may share an image folder; servers of one database share one copy)."""
     folder = Path(store.images_dir) / SAVED_FOLDER
-    return folder / f"{VOCABULARY_NAME}.faiss", folder / f"{VOCABULARY_NAME}.json"
+    name = f"{VOCABULARY_NAME}-{hashlib.sha256(str(store.location).encode()).hexdigest()[:16]}"
+    return folder / f"{name}.faiss", folder / f"{name}.json"
 
 
 def _digest(ids: np.ndarray) -> str:
@@ -187,7 +189,8 @@ def _write_saved(store, index: RetrievalIndex) -> None:
         faiss.write_index(index.index, str(index_path) + tag)
         os.replace(str(index_path) + tag, index_path)
         Path(str(meta_path) + tag).write_text(json.dumps(
-            {"vocabulary": VOCABULARY_NAME, "images": int(len(ids)), "ids_sha256": _digest(ids)}) + "\n")
+            {"vocabulary": VOCABULARY_NAME, "database": str(store.location), "images": int(len(ids)),
+             "ids_sha256": _digest(ids)}) + "\n")
         os.replace(str(meta_path) + tag, meta_path)
     except (OSError, RuntimeError):
         for leftover in (Path(str(index_path) + tag), Path(str(meta_path) + tag)):

@@ -118,3 +118,18 @@ def test_a_saved_index_that_disagrees_with_the_database_is_rebuilt(store, monkey
     calls = _counting(monkeypatch, store)
     index_for(store)                                # and the rewritten copy is good again
     assert None not in calls
+
+
+def test_two_databases_sharing_an_image_folder_keep_their_own_index(tmp_path, monkeypatch):
+    shared = tmp_path / "images"
+    with Store(tmp_path / "a.sqlite", images_dir=shared) as a, Store(tmp_path / "b.sqlite", images_dir=shared) as b:
+        ingest(a, load_manifest(_manifest(tmp_path, 3)))
+        ingest(b, load_manifest(_manifest(tmp_path, 10)))
+        _restart()
+        index_for(a), index_for(b)
+        assert saved_paths(a) != saved_paths(b) and all(p.is_file() for p in (*saved_paths(a), *saved_paths(b)))
+        for store, images in ((a, 6), (b, 20)):
+            _restart()
+            calls = _counting(monkeypatch, store)
+            assert index_for(store).size == images and None not in calls
+            monkeypatch.undo()
