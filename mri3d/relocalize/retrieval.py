@@ -183,15 +183,15 @@ def _write_saved(store, index: RetrievalIndex) -> None:
     written leaves the process with its in-memory index only."""
     index_path, meta_path = saved_paths(store)
     ids = faiss.vector_to_array(index.index.id_map)
-    tag = f".tmp-{os.getpid()}-{threading.get_ident()}"
+    tag = f".tmp-{os.getpid()}-{threading.get_ident()}-"   # the image store's prefix for unfinished files
+    index_tmp, meta_tmp = index_path.with_name(tag + index_path.name), meta_path.with_name(tag + meta_path.name)
     try:
         index_path.parent.mkdir(parents=True, exist_ok=True)
-        faiss.write_index(index.index, str(index_path) + tag)
-        os.replace(str(index_path) + tag, index_path)
-        Path(str(meta_path) + tag).write_text(json.dumps(
-            {"vocabulary": VOCABULARY_NAME, "database": str(store.location), "images": int(len(ids)),
-             "ids_sha256": _digest(ids)}) + "\n")
-        os.replace(str(meta_path) + tag, meta_path)
+        faiss.write_index(index.index, str(index_tmp))
+        os.replace(index_tmp, index_path)
+        meta_tmp.write_text(json.dumps({"vocabulary": VOCABULARY_NAME, "database": str(store.location),
+                                        "images": int(len(ids)), "ids_sha256": _digest(ids)}) + "\n")
+        os.replace(meta_tmp, meta_path)
     except (OSError, RuntimeError):
-        for leftover in (Path(str(index_path) + tag), Path(str(meta_path) + tag)):
+        for leftover in (index_tmp, meta_tmp):
             leftover.unlink(missing_ok=True)

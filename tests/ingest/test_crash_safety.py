@@ -145,11 +145,20 @@ def check_consistent(db: Path, stereo: bool = True) -> dict:
         conn.close()
 
 
+def image_files(folder: Path) -> list[Path]:
+    """The files of an image folder that have their final name, but for the relocalisation index saved in its
+    ``retrieval/`` folder (mri3d.relocalize.retrieval), which may hold only that index's two files."""
+    saved = [p for p in (folder / "retrieval").glob("*") if not p.name.startswith(".tmp-")]
+    assert sorted(p.suffix for p in saved) in ([], [".faiss", ".json"]), saved
+    return [p for p in folder.rglob("*") if p.is_file() and not p.name.startswith(".tmp-")
+            and (folder / "retrieval") not in p.parents]
+
+
 def named_files(db: Path) -> int:
     """Image files the store has given their final (hash) name so far; temporary files are not counted."""
     folder = db.with_name(db.name + ".images")
     try:
-        return sum(1 for p in folder.rglob("*") if p.is_file() and not p.name.startswith(".tmp-"))
+        return len(image_files(folder))
     except FileNotFoundError:
         return 0
 
@@ -372,7 +381,6 @@ def test_sigkill_at_random_moments_never_leaves_half_a_pair(tmp_path):
             assert conn.execute("SELECT count(DISTINCT blob_sha256) FROM image").fetchone()[0] == 2 * N_PAIRS
         finally:
             conn.close()
-        # left-over temporary files of killed writes are allowed, but nothing else besides the 60 blobs
-        images_dir = db.with_name(db.name + ".images")
-        named = [p for p in images_dir.rglob("*") if p.is_file() and not p.name.startswith(".tmp-")]
-        assert len(named) == 2 * N_PAIRS
+        # left-over temporary files of killed writes are allowed, but nothing else besides the 60 blobs (and
+        # the saved relocalisation index)
+        assert len(image_files(db.with_name(db.name + ".images"))) == 2 * N_PAIRS

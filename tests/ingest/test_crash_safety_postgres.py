@@ -18,7 +18,8 @@ import time
 from pathlib import Path
 
 import pytest
-from test_crash_safety import CLI, FAULT_PRELUDE, N_PAIRS, SEED, Watched, karlsruhe_manifest, named_files, run_watched
+from test_crash_safety import (CLI, FAULT_PRELUDE, N_PAIRS, SEED, Watched, image_files, karlsruhe_manifest, named_files,
+                               run_watched)
 
 from tests.db.pg_consistency import check_consistent_pg
 from tests.pgcluster import create_database
@@ -123,5 +124,4 @@ def test_sigkill_at_random_moments_never_leaves_half_a_pair(pg_cluster, tmp_path
         report = json.loads(result.stdout)
         assert report["stored"] + report["already_stored"] == N_PAIRS and report["skipped"] == 0, report
         assert t.check() == {"pairs": N_PAIRS, "images": 2 * N_PAIRS, "blobs": 2 * N_PAIRS}, log
-        named = [p for p in t.images.rglob("*") if p.is_file() and not p.name.startswith(".tmp-")]
-        assert len(named) == 2 * N_PAIRS
+        assert len(image_files(t.images)) == 2 * N_PAIRS
