@@ -8,8 +8,9 @@ from __future__ import annotations
 
 import os
 
-from mri3d.db.common import LocationError, check_location, is_url
-from mri3d.db.store import Store
+from pathlib import Path
+
+from mri3d.db.common import DatabaseError, LocationError, check_location, is_url
 
 IMAGES_DIR_ENV = "MRI3D_IMAGES_DIR"
 
@@ -26,4 +27,8 @@ def connect(location: str | os.PathLike, images_dir: str | os.PathLike | None = 
         from mri3d.db.postgres import PostgresStore  # psycopg is loaded only when a URL is used
 
         return PostgresStore(location, images_dir, create=create)
+    if not create and not Path(location).resolve().is_file():  # said before numpy and sqlite-utils load
+        raise DatabaseError(f"no database at {Path(location).resolve()} (ingest a drive first, or check --db)")
+    from mri3d.db.store import Store
+
     return Store(location, create=create, images_dir=images_dir)

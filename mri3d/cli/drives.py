@@ -133,15 +133,15 @@ def listing_options(fn):
 
 def _listing(kind: str, db_path, near, radius_m, bbox, drive, limit, offset, as_json, as_geojson, sees=None,
              max_range_m=None):
-    from mri3d import catalog, geojson
-
     if sees is None and max_range_m is not None:
         raise InputError("goes with --sees", "max_range_m")
     if sees is not None and (near or bbox):
         raise InputError("cannot be combined with --near or --bbox (--max-range-m bounds the search)", "sees")
-    q = catalog.PairQuery(near=parse_floats(near, 2, "near"), radius_m=radius_m,
-                          bbox=parse_floats(bbox, 4, "bbox"), drive=drive, limit=limit, offset=offset)
-    with open_store(db_path) as store:
+    near, bbox = parse_floats(near, 2, "near"), parse_floats(bbox, 4, "bbox")
+    with open_store(db_path) as store:  # a --db typo is said before numpy, pyproj and the catalogue load
+        from mri3d import catalog, geojson
+
+        q = catalog.PairQuery(near=near, radius_m=radius_m, bbox=bbox, drive=drive, limit=limit, offset=offset)
         if sees is not None:
             from mri3d.measure import visibility  # OpenCV and the measurement stack: only for --sees
 

@@ -26,8 +26,8 @@ finally:
 """
 
 
-def imported_by(*args: str) -> list[str]:
-    code = PROBE.replace("json.loads(HEAVY)", repr(json.dumps(HEAVY)).join(("json.loads(", ")")))
+def imported_by(*args: str, heavy=HEAVY) -> list[str]:
+    code = PROBE.replace("json.loads(HEAVY)", repr(json.dumps(list(heavy))).join(("json.loads(", ")")))
     done = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, timeout=300)
     line = [x for x in done.stderr.splitlines() if x.startswith("IMPORTED ")]
     assert line, done.stderr
@@ -45,4 +45,7 @@ def test_listing_pairs_imports_no_vision_no_adjustment_no_http(karlsruhe_db):
 
 
 def test_a_database_typo_is_reported_without_the_stack(tmp_path):
-    assert imported_by("pairs", "--db", str(tmp_path / "no-such.sqlite")) == []
+    """Not even numpy, pyproj or sqlite-utils: the missing file is said first."""
+    for command in ("pairs", "images"):
+        assert imported_by(command, "--db", str(tmp_path / "no-such.sqlite"),
+                           heavy=(*HEAVY, "numpy", "pyproj", "sqlite_utils")) == []
