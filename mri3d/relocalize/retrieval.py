@@ -76,16 +76,27 @@ class RetrievalIndex:
     def __init__(self, image_ids: np.ndarray, vectors: np.ndarray):
         dim = vectors.shape[1] if len(vectors) else vocabulary().size
         self.index = faiss.IndexIDMap2(faiss.IndexFlatIP(dim))
-        if len(image_ids):
-            self.index.add_with_ids(np.ascontiguousarray(vectors, np.float32), np.asarray(image_ids, np.int64))
-        self.size = int(len(image_ids))
+        self.add(image_ids, vectors)
 
     @classmethod
     def of(cls, mapped: faiss.IndexIDMap2) -> RetrievalIndex:
         """The index around an existing FAISS ``IndexIDMap2`` (one read from disk)."""
         index = cls.__new__(cls)
-        index.index, index.size = mapped, int(mapped.ntotal)
+        index.index = mapped
         return index
+
+    @property
+    def size(self) -> int:
+        """Vectors held."""
+        return int(self.index.ntotal)
+
+    def ids(self) -> np.ndarray:
+        """Image ids held, in the order they were added."""
+        return faiss.vector_to_array(self.index.id_map)
+
+    def add(self, image_ids: np.ndarray, vectors: np.ndarray) -> None:
+        if len(image_ids):
+            self.index.add_with_ids(np.ascontiguousarray(vectors, np.float32), np.asarray(image_ids, np.int64))
 
     def search(self, vector: np.ndarray, k: int, allowed_ids=None) -> list[tuple[int, float]]:
         """Up to k (image id, cosine) best first; only ``allowed_ids`` when given."""
@@ -145,10 +156,7 @@ def _saved_or_built(store) -> RetrievalIndex:
     if index is None:
         index = RetrievalIndex(*store.retrieval_vectors(VOCABULARY_NAME))
     else:  # the saved one holds a subset of today's ids: add the others
-        new = np.setdiff1d(ids, faiss.vector_to_array(index.index.id_map))
-        new_ids, vectors = store.retrieval_vectors(VOCABULARY_NAME, new)
-        index.index.add_with_ids(np.ascontiguousarray(vectors, np.float32), new_ids)
-        index.size += len(new_ids)
+        index.add(*store.retrieval_vectors(VOCABULARY_NAME, np.setdiff1d(ids, index.ids())))
     _write_saved(store, index)
     return index
 
@@ -182,7 +190,7 @@ def _write_saved(store, index: RetrievalIndex) -> None:
     """Write the index and its description whole (temporary names, then renamed); a folder that cannot be
     written leaves the process with its in-memory index only."""
     index_path, meta_path = saved_paths(store)
-    ids = faiss.vector_to_array(index.index.id_map)
+    ids = index.ids()
     tag = f".tmp-{os.getpid()}-{threading.get_ident()}-"   # the image store's prefix for unfinished files
     index_tmp, meta_tmp = index_path.with_name(tag + index_path.name), meta_path.with_name(tag + meta_path.name)
     try:

@@ -95,6 +95,14 @@ DENSE_CELLS_PER_POINT = 16
 a sparser one by sorting its keys."""
 
 
+def _sorted_groups(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(stable sort order, unique keys ascending, start of each key's run in the sorted order) of ``keys``."""
+    order = np.argsort(keys, kind="stable")
+    ordered = keys[order]
+    starts = np.flatnonzero(np.r_[True, ordered[1:] != ordered[:-1]]) if len(keys) else np.zeros(0, np.int64)
+    return order, ordered[starts], starts
+
+
 class _SparseSums:
     """Sorted unique int64 keys with per-key int64 sums, float minima and maxima.
 
@@ -121,10 +129,7 @@ class _SparseSums:
     def _merge(self) -> None:
         if not self._held:
             return
-        keys = np.concatenate([self._keys, *(h[0] for h in self._held)])
-        order = np.argsort(keys, kind="stable")
-        keys = keys[order]
-        starts = np.flatnonzero(np.r_[True, keys[1:] != keys[:-1]]) if len(keys) else np.zeros(0, np.int64)
+        order, keys, starts = _sorted_groups(np.concatenate([self._keys, *(h[0] for h in self._held)]))
         merged = np.empty((len(self._columns), len(starts)), dtype=np.int64)
         n, e = self._n_sum, self._n_ext
         for j in range(n):   # one contiguous row at a time: gathers and reductions stay in cache-friendly order
@@ -134,7 +139,7 @@ class _SparseSums:
             for k, reduce in ((n + j, np.minimum), (n + e + j, np.maximum)):
                 row = np.concatenate([self._columns[k].view(np.float64), *(h[2][j] for h in self._held)])
                 merged[k] = (reduce.reduceat(np.take(row, order), starts) if len(starts) else row).view(np.int64)
-        self._keys, self._columns = keys[starts], merged
+        self._keys, self._columns = keys, merged
         self._held, self._held_rows = [], 0
 
     @property
@@ -225,16 +230,13 @@ class VoxelGrid:
         lo, extent = lo.astype(np.int64), (hi - lo).astype(np.int64) + 1
         cells = int(extent[0]) * int(extent[1]) * int(extent[2])
         if cells > DENSE_CELLS_PER_POINT * n:
-            keys = _pack(idx.T.astype(np.int64))
-            order = np.argsort(keys, kind="stable")
-            keys = keys[order]
-            starts = np.flatnonzero(np.r_[True, keys[1:] != keys[:-1]])
+            order, keys, starts = _sorted_groups(_pack(idx.T.astype(np.int64)))
             sums = np.empty((7, len(starts)), dtype=np.int64)
             sums[0] = np.diff(np.r_[starts, n])
             for j in range(3):
                 sums[1 + j] = np.add.reduceat(np.take(q[j].astype(np.int64), order), starts)
                 sums[4 + j] = np.add.reduceat(np.take(c[:, j].astype(np.int64), order), starts)
-            return keys[starts], sums
+            return keys, sums
         idx -= lo[:, None]
         linear = ((idx[0] * extent[1] + idx[1]) * extent[2] + idx[2]).astype(np.int64)
         count = np.bincount(linear, minlength=cells)

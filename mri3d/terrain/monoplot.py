@@ -147,8 +147,9 @@ def ray_direction(K: np.ndarray, dist: np.ndarray, R_enu_from_cam: np.ndarray, p
     return d / np.linalg.norm(d)
 
 
-def intersect_dsm(c: np.ndarray, d: np.ndarray, dsm: Dsm, max_range_m: float = DEFAULT_MAX_RANGE_M) -> float:
-    """The range s (m) at which the ray c + s d first goes below the DSM's surface (see the module docstring)."""
+def intersect_dsm(c_enu: np.ndarray, d_enu: np.ndarray, dsm: Dsm, max_range_m: float = DEFAULT_MAX_RANGE_M) -> float:
+    """The range s (m) at which the ray c_enu + s d_enu (camera centre, m; unit direction; ENU) first goes below
+    the DSM's surface (see the module docstring)."""
     step = max(0.5 * dsm.cell_m, 0.01)
     s = np.arange(0.5, max_range_m + step, step)
     if len(s) > 200_000:
@@ -157,7 +158,7 @@ def intersect_dsm(c: np.ndarray, d: np.ndarray, dsm: Dsm, max_range_m: float = D
     def g(ss) -> np.ndarray:
         """Height above the surface of the ray's points at ranges ``ss`` (m)."""
         ss = np.atleast_1d(ss)
-        return c[2] + ss * d[2] - dsm.up(c + np.outer(ss, d))
+        return c_enu[2] + ss * d_enu[2] - dsm.up(c_enu + np.outer(ss, d_enu))
 
     first = None
     for start in range(0, len(s), 512):               # march in chunks: most rays meet the ground early
@@ -194,19 +195,19 @@ def intersect_dsm(c: np.ndarray, d: np.ndarray, dsm: Dsm, max_range_m: float = D
     raise GeometryError(f"the ray does not meet the DSM within {max_range_m:g} m", FIELD)
 
 
-def _rotated(R: np.ndarray, theta: np.ndarray) -> np.ndarray:
-    return cv2.Rodrigues(np.asarray(theta, float).reshape(3, 1))[0] @ R
+def _rotated(R_enu_from_cam: np.ndarray, theta_enu: np.ndarray) -> np.ndarray:
+    """``R_enu_from_cam`` turned by the small ENU rotation vector ``theta_enu`` (rad), as the pose covariance's."""
+    return cv2.Rodrigues(np.asarray(theta_enu, float).reshape(3, 1))[0] @ R_enu_from_cam
 
 
 def monoplot_ray(camera: StoredCamera, px, dsm: Dsm, sigma_px: float = DEFAULT_SIGMA_PX,
                  sigma_dsm_m: float = DEFAULT_SIGMA_DSM_M, max_range_m: float = DEFAULT_MAX_RANGE_M) -> Monoplot:
     """The point where the ray of ``px`` (raw pixel) meets ``dsm``, with its covariance (module docstring)."""
-    T = camera.T_enu_from_cam
-    R, c = T[:3, :3], T[:3, 3]
+    R_enu_from_cam, c_enu = camera.T_enu_from_cam[:3, :3], camera.T_enu_from_cam[:3, 3]
     px = np.asarray(px, float)
-    d = ray_direction(camera.K, camera.dist, R, px, camera.rectified)
-    s = intersect_dsm(c, d, dsm, max_range_m)
-    X = c + s * d
+    d = ray_direction(camera.K, camera.dist, R_enu_from_cam, px, camera.rectified)
+    s = intersect_dsm(c_enu, d, dsm, max_range_m)
+    X = c_enu + s * d
     h = 0.5 * dsm.cell_m
     grad = (dsm.up(np.array([X + [h, 0, 0], X - [h, 0, 0], X + [0, h, 0], X - [0, h, 0]])) * [1, -1, 1, -1]) / (2 * h)
     ze, zn = float(grad[0] + grad[1]), float(grad[2] + grad[3])
@@ -221,8 +222,9 @@ def monoplot_ray(camera: StoredCamera, px, dsm: Dsm, sigma_px: float = DEFAULT_S
 
     def hit(params: np.ndarray) -> np.ndarray:
         """The ray of the perturbed camera and pixel against the tangent plane moved up by params[8]."""
-        c_p = c + params[:3]
-        d_p = ray_direction(camera.K, camera.dist, _rotated(R, params[3:6]), px + params[6:8], camera.rectified)
+        c_p = c_enu + params[:3]
+        d_p = ray_direction(camera.K, camera.dist, _rotated(R_enu_from_cam, params[3:6]), px + params[6:8],
+                            camera.rectified)
         X0 = X + [0.0, 0.0, params[8]]
         return c_p + (normal @ (X0 - c_p)) / (normal @ d_p) * d_p
 
