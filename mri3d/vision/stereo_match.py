@@ -304,6 +304,11 @@ def gaussian_factor(window_px: int, weight_sigma_px: float) -> np.ndarray:
     return e
 
 
+DIRECT_CORRELATION_MAX_HW = 5
+"""Windows up to 11 x 11 px are correlated with ``cv2.filter2D`` (direct, about twice as fast as matchTemplate there;
+OpenCV switches float32 filter2D to DFTs at 130 kernel pixels, 13 x 13), larger ones with ``cv2.matchTemplate``: the same
+sums, in float32."""
+
 FLAT_WINDOW_VARIANCE = 1e-10
 """A window whose weighted variance is below this times (grey-level range of its region)^2 is flat: no match."""
 
@@ -317,8 +322,9 @@ class WeightedSums:
     (``outer(e, e)``), so the window means ``b`` and the window sums ``sum W (P - b)^2`` come from three
     separable float64 filters, computed once per region and shared by every template searched in it (the
     shifted windows of the depth-edge check, the second window, or every point of a pair when the region is
-    the whole image, :class:`PairSums`); a template then costs one plain ``TM_CCORR`` of ``W (T - a)``. The
-    region's grey levels are offset by their mean first (NCC does not change), which keeps the float32
+    the whole image, :class:`PairSums`); a template then costs one plain correlation of ``W (T - a)``
+    (``filter2D`` or ``TM_CCORR``, :data:`DIRECT_CORRELATION_MAX_HW`). The region's grey levels are offset by
+    their mean first (NCC does not change), which keeps the float32
     correlation and the sums well away from cancellation; ``b`` and the sums are kept in float32
     after the float64 computation. Agreement on Motorcycle: within 2e-6 of the float64 reference, where OpenCV's
     own masked matchTemplate (float32 DFTs) is up to 2.6e-4 off it (tests/vision/test_stereo_match.py).
@@ -343,6 +349,7 @@ class WeightedSums:
         e = gaussian_factor(window_px, weight_sigma_px)
         self.W = np.outer(e * e, e * e)
         self.M = np.outer(e, e) / (float(e.sum()) ** 2)                     # normalised: the weighted mean's
+        self._W_flat, self._M_flat = self.W.ravel(), self.M.ravel()
         sum_m, sum_w = float(e.sum()) ** 2, float((e * e).sum()) ** 2
         n_r, n_c = rows[1] - rows[0] + 1, cols[1] - cols[0] + 1
 
@@ -365,15 +372,19 @@ class WeightedSums:
         hw = self.hw
         i0, i1 = rows[0] - self.rows[0], rows[1] - self.rows[0] + 1
         j0, j1 = cols[0] - self.cols[0], cols[1] - self.cols[0] + 1
-        T = template.astype(np.float64)
-        t = T - float((self.M * T).sum())
-        wt = self.W * t
-        c = cv2.matchTemplate(self.region32[i0:i1 + 2 * hw, j0:j1 + 2 * hw], wt.astype(np.float32), cv2.TM_CCORR)
-        t2 = float((wt * t).sum())                                         # sum W (T - a)^2
-        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-            c -= self.b[i0:i1, j0:j1] * np.float32(wt.sum())                  # sum W (T - a)(P - b)
-            c *= self.inv_q[i0:i1, j0:j1]
-            c *= np.float32(1.0 / math.sqrt(t2) if t2 > 0 else np.nan)
+        T = template.astype(np.float64).ravel()
+        t = T - float(self._M_flat @ T)
+        wt = self._W_flat * t
+        region, kernel = self.region32[i0:i1 + 2 * hw, j0:j1 + 2 * hw], wt.astype(np.float32).reshape(self.W.shape)
+        if hw <= DIRECT_CORRELATION_MAX_HW:    # OpenCV filters small kernels directly, matchTemplate goes through DFTs
+            c = cv2.filter2D(region, cv2.CV_32F, kernel, anchor=(hw, hw), borderType=cv2.BORDER_CONSTANT)[hw:-hw, hw:-hw]
+        else:
+            c = cv2.matchTemplate(region, kernel, cv2.TM_CCORR)
+        t2 = float(wt @ t)                                                  # sum W (T - a)^2
+        # No errstate needed: NaN (flat windows) propagates silently and |c| <= sqrt(t2 q2) cannot overflow.
+        c -= self.b[i0:i1, j0:j1] * np.float32(wt.sum())                      # sum W (T - a)(P - b)
+        c *= self.inv_q[i0:i1, j0:j1]
+        c *= np.float32(1.0 / math.sqrt(t2) if t2 > 0 else np.nan)
         ncc = c.astype(np.float64)
         ncc[~(np.abs(ncc) <= 1.0 + 1e-4)] = -1.0
         np.minimum(ncc, 1.0, out=ncc)
@@ -386,7 +397,8 @@ class PairSums:
     Made once per pair (a server keeps it with the rectified images, ``mri3d.measure.cache``), it turns
     each of a match's dozen searches into one small correlation. The right image's sums for the main window
     and for the small windows (second window, shifted windows), the left image's for the main window (the
-    back-match). About 12 bytes a pixel per image and window size (float32 grey, means and sums).
+    back-match). About 12 bytes a pixel per image and window size (float32 grey, means and sums), and 8 bytes
+    a pixel for the right image's cubic B-spline coefficients (the subpixel refinement's resampler).
     """
 
     def __init__(self, left_rect: np.ndarray, right_rect: np.ndarray, window_px: int = 15,
@@ -397,6 +409,7 @@ class PairSums:
         self.right = {size: WeightedSums(right_rect, None, None, size, ratio * size)
                       for size in {window_px, small_window_px}}
         self.left = {window_px: WeightedSums(left_rect, None, None, window_px, ratio * window_px, field="left_rect")}
+        self.right_spline = _Resampler.whole_image(right_rect)
 
     def get(self, side: str, size: int, weight_sigma_px: float) -> WeightedSums | None:
         """The sums of ``side`` ('left', 'right') for ``size`` windows of Gaussian sigma ``weight_sigma_px``, or None."""
@@ -405,7 +418,8 @@ class PairSums:
         return (self.left if side == "left" else self.right).get(size)
 
     def memory_bytes(self) -> int:
-        return sum(ws.memory_bytes() for ws in (*self.right.values(), *self.left.values()))
+        return (sum(ws.memory_bytes() for ws in (*self.right.values(), *self.left.values()))
+                + self.right_spline.coeffs.nbytes)
 
 
 # ---- the match ----------------------------------------------------------------------------
@@ -529,7 +543,7 @@ def match_point(left_rect, right_rect, uv_left_rect, window_px=15, min_disparity
     # Candidates: the rows strictly inside the band (a peak on its edge rows may lie beyond them).
     top = 1 if n_rows >= 3 else 0
     inner = ncc[top:n_rows - top]
-    i, j = (int(k) for k in np.unravel_index(int(np.argmax(inner)), inner.shape))
+    i, j = _argmax2d(inner)
     i += top
     score = float(ncc[i, j])
     d_peak = u0 - (cmin + j)
@@ -585,16 +599,19 @@ def match_point(left_rect, right_rect, uv_left_rect, window_px=15, min_disparity
     two_d = n_rows >= 3
     f3 = ncc[i - 1:i + 2, j - 1:j + 2] if two_d else ncc[i:i + 1, j - 1:j + 2]
     step, c_uu, rho = _quadratic_peak(f3, score)
-    if np.any(np.abs(step) > 1.0):
+    if abs(step[0]) > 1.0 or abs(step[1]) > 1.0:
         raise GeometryError(f"the correlation peak (score {score:.3f}) is not a 2D maximum: the quadratic fit puts it "
                             f"({step[0]:+.2f}, {step[1]:+.2f}) px away (a linear feature)", FIELD)
     x0, y0 = cmin + j, rmin + i
     x, y = x0 + step[0], y0 + step[1]
-    resampler = _Resampler(right, x0, y0, hw + 8) if REFINE_ITERATIONS else None
+    resampler = None
+    if REFINE_ITERATIONS:
+        resampler = sums.right_spline if sums is not None else _Resampler(right, x0, y0, hw + 8)
+    template_ncc = _TemplateNCC(template, mask)
     for _ in range(REFINE_ITERATIONS):
-        f3 = _ncc_around(resampler, template, mask, x, y, two_d, REFINE_SPACING_PX)
+        f3 = _ncc_around(resampler, template_ncc, x, y, two_d, REFINE_SPACING_PX)
         step, c_uu, rho = _quadratic_peak(f3, score)
-        step = np.clip(step, -1.0, 1.0) * REFINE_SPACING_PX
+        step = (min(max(step[0], -1.0), 1.0) * REFINE_SPACING_PX, min(max(step[1], -1.0), 1.0) * REFINE_SPACING_PX)
         c_uu *= REFINE_SPACING_PX ** 2
         x, y = x + step[0], y + step[1]
         if abs(x - x0) > 1.0 or abs(y - y0) > 1.0:
@@ -628,9 +645,14 @@ def _parabola_offset(profile: np.ndarray, j: int) -> float:
     """Subpixel offset (samples, within +-0.5) of the parabola through profile[j-1:j+2]; 0 at an end or a flat top."""
     if j <= 0 or j >= len(profile) - 1:
         return 0.0
-    a, b, c = profile[j - 1], profile[j], profile[j + 1]
+    a, b, c = float(profile[j - 1]), float(profile[j]), float(profile[j + 1])
     curvature = a - 2.0 * b + c
-    return float(np.clip(0.5 * (a - c) / curvature, -0.5, 0.5)) if curvature < 0 else 0.0
+    return min(max(0.5 * (a - c) / curvature, -0.5), 0.5) if curvature < 0 else 0.0
+
+
+def _argmax2d(a: np.ndarray) -> tuple[int, int]:
+    """(row, column) of the first maximum of the 2D array ``a`` (``np.unravel_index(np.argmax(a))``)."""
+    return divmod(int(a.argmax()), a.shape[1])
 
 
 def _check_ambiguity(profile: np.ndarray, j: int, score: float, d_of_col0: int, max_ambiguity: float) -> float:
@@ -638,17 +660,23 @@ def _check_ambiguity(profile: np.ndarray, j: int, score: float, d_of_col0: int, 
 
     ``profile``: best NCC per column of the search strip (integer disparity ``d_of_col0 - column``).
     """
-    n_cols = len(profile)
+    values = profile.tolist()
+    n_cols = len(values)
     lo = hi = j
-    while lo > 0 and profile[lo - 1] < profile[lo]:
+    while lo > 0 and values[lo - 1] < values[lo]:
         lo -= 1
-    while hi < n_cols - 1 and profile[hi + 1] < profile[hi]:
+    while hi < n_cols - 1 and values[hi + 1] < values[hi]:
         hi += 1
-    outside = (np.arange(n_cols) < lo) | (np.arange(n_cols) > hi)
-    if not outside.any():
+    k, second = -1, -math.inf           # the first largest sample outside the lobe [lo, hi]
+    if lo > 0:
+        k = int(profile[:lo].argmax())
+        second = values[k]
+    if hi < n_cols - 1:
+        k_right = hi + 1 + int(profile[hi + 1:].argmax())
+        if values[k_right] > second:
+            k, second = k_right, values[k_right]
+    if k < 0:
         return -1.0
-    k = int(np.argmax(np.where(outside, profile, -np.inf)))
-    second = float(profile[k])
     if second / score > max_ambiguity:
         raise GeometryError(f"ambiguous match: second peak {second:.3f} at disparity {d_of_col0 - k} px vs "
                             f"{score:.3f} at {d_of_col0 - j} px (ratio {second / score:.3f} > max_ambiguity "
@@ -670,7 +698,7 @@ def _check_second_window(sums: WeightedSums, template: np.ndarray, ncc: np.ndarr
     margin = (template.shape[0] - small_px) // 2
     small = template[margin:margin + small_px, margin:margin + small_px]
     ncc_small = sums.ncc(small, rows, cols)
-    i2, j2 = (int(k) for k in np.unravel_index(int(np.argmax(ncc_small)), ncc_small.shape))
+    i2, j2 = _argmax2d(ncc_small)
     i, j = peak
     if abs(j2 - j) > 1 or abs(i2 - i) > 1:
         raise GeometryError(f"window sizes disagree: the {small_px} x {small_px} px window matches best at disparity "
@@ -743,7 +771,7 @@ def _shifted_window_disparity(left: np.ndarray, sums: WeightedSums, uc: int, vc:
     ncc = sums.ncc(template, (rmin, rmax), (cmin, cmax))
     top = 1 if ncc.shape[0] >= 3 else 0
     inner = ncc[top:ncc.shape[0] - top]
-    i, j = (int(k) for k in np.unravel_index(int(np.argmax(inner)), inner.shape))
+    i, j = _argmax2d(inner)
     score = float(inner[i, j])
     if score < min_score or j == 0 or j == inner.shape[1] - 1:
         return None
@@ -814,33 +842,34 @@ def _valid_ncc(ncc: np.ndarray) -> np.ndarray:
     return np.maximum(ncc, -1.0, out=ncc)
 
 
-def _quadratic_peak(f: np.ndarray, score: float) -> tuple[np.ndarray, float, float]:
+def _quadratic_peak(f: np.ndarray, score: float) -> tuple[tuple[float, float], float, float]:
     """Peak of the quadratic through 3 x 3 (or 1 x 3) NCC samples centred on the best one.
 
     Returns the step (du, dv) from the centre sample, ``[(-H)^-1]_uu`` and the NCC at the peak,
-    in units of the sample spacing. Refuses a peak that is not a maximum.
+    in units of the sample spacing (the 2 x 2 solve in closed form). Refuses a peak that is not a maximum.
     """
-    c = 0 if f.shape[0] == 1 else 1
-    gu = 0.5 * (f[c, 2] - f[c, 0])
-    Huu = f[c, 2] - 2.0 * f[c, 1] + f[c, 0]
-    if f.shape[0] == 3:
-        gv = 0.5 * (f[2, 1] - f[0, 1])
-        Hvv = f[2, 1] - 2.0 * f[1, 1] + f[0, 1]
-        Huv = 0.25 * (f[2, 2] - f[2, 0] - f[0, 2] + f[0, 0])
-        H = np.array([[Huu, Huv], [Huv, Hvv]])
-        g = np.array([gu, gv])
-        if not (Huu < 0 and np.linalg.det(H) > 0):
+    rows = f.tolist()
+    mid = rows[0] if len(rows) == 1 else rows[1]
+    gu = 0.5 * (mid[2] - mid[0])
+    Huu = mid[2] - 2.0 * mid[1] + mid[0]
+    if len(rows) == 3:
+        top, bottom = rows[0], rows[2]
+        gv = 0.5 * (bottom[1] - top[1])
+        Hvv = bottom[1] - 2.0 * mid[1] + top[1]
+        Huv = 0.25 * (bottom[2] - bottom[0] - top[2] + top[0])
+        det = Huu * Hvv - Huv * Huv
+        if not (Huu < 0 and det > 0):
             raise GeometryError(f"the correlation peak (score {score:.3f}) is not a 2D maximum (a linear feature: "
                                 "its position along itself is undetermined)", FIELD)
-        step = -np.linalg.solve(H, g)
-        c_uu = float(np.linalg.inv(-H)[0, 0])
+        step = ((Huv * gv - Hvv * gu) / det, (Huv * gu - Huu * gv) / det)     # -H^-1 g
+        c_uu = -Hvv / det                                                      # [(-H)^-1]_uu
+        rho = min(1.0, mid[1] + 0.5 * (gu * step[0] + gv * step[1]))
     else:
         if not Huu < 0:
             raise GeometryError(f"the correlation peak (score {score:.3f}) is flat along the row", FIELD)
-        g = np.array([gu])
-        step = np.array([-gu / Huu, 0.0])
-        c_uu = float(-1.0 / Huu)
-    rho = min(1.0, float(f[c, 1] + 0.5 * g @ step[:g.size]))
+        step = (-gu / Huu, 0.0)
+        c_uu = -1.0 / Huu
+        rho = min(1.0, mid[1] + 0.5 * gu * step[0])
     return step, c_uu, rho
 
 
@@ -856,11 +885,12 @@ def _bspline_weights(t: np.ndarray) -> np.ndarray:
 
 
 @functools.lru_cache(maxsize=16)
-def _window_taps(k: int, hw: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Tap offsets (1, 2 hw + 1, 4) of a window's samples from floor(centre), and the window and sample indices
-    (k, 1, 1) and (1, 2 hw + 1, 1) that place them (:meth:`_Resampler._pass`)."""
+def _window_taps(k: int, hw: int) -> tuple[np.ndarray, np.ndarray]:
+    """Tap offsets (1, 2 hw + 1, 4) of a window's samples from floor(centre), and the flat column (k, 2 hw + 1, 1)
+    of window k's sample g in the (rows, k, 2 hw + 1) weights (:meth:`_Resampler._pass`)."""
+    g = 2 * hw + 1
     offsets = np.arange(-hw, hw + 1)[None, :, None] + np.arange(-1, 3)[None, None, :]
-    return offsets, np.arange(k)[:, None, None], np.arange(2 * hw + 1)[None, :, None]
+    return offsets, (np.arange(k)[:, None, None] * g + np.arange(g)[None, :, None])
 
 
 class _Resampler:
@@ -883,16 +913,25 @@ class _Resampler:
         coeffs = ndimage.spline_filter(region.astype(np.float64), order=3, mode="mirror")
         self.coeffs = np.pad(coeffs, self.PAD, mode="reflect")  # numpy's "reflect" is scipy's "mirror"
 
+    @classmethod
+    def whole_image(cls, image: np.ndarray) -> "_Resampler":
+        """The resampler of the whole image: its coefficients computed once (a stored pair's, in :class:`PairSums`)
+        and shared by every refinement in it; away from the image border they agree with a region's to ~1e-9."""
+        return cls(image, 0, 0, max(image.shape[:2]))
+
     def _pass(self, positions: np.ndarray, hw: int, lo: int, n: int) -> np.ndarray:
         """(n, k, 2 hw + 1) banded weights: coefficient ``lo + i`` (padded index) -> sample g of window k."""
         base = np.floor(positions)
-        offsets, k, g = _window_taps(len(positions), hw)
-        index = base.astype(np.int64)[:, None, None] + (offsets + (self.PAD - lo))   # (k, 2hw+1, 4)
-        if index.min() < 0 or index.max() > n - 1:
+        k, g = len(positions), 2 * hw + 1
+        offsets, column = _window_taps(k, hw)
+        first = int(base.min()) + self.PAD - lo
+        if first - hw - 1 < 0 or int(base.max()) + self.PAD - lo + hw + 2 > n - 1:
             raise GeometryError("the subpixel refinement left the resampled region", FIELD)
-        weights = np.zeros((n, len(positions), 2 * hw + 1))
-        weights[index, k, g] = _bspline_weights(positions - base)[:, None, :]
-        return weights
+        row = base.astype(np.int64)[:, None, None] + (offsets + (self.PAD - lo))       # (k, 2hw+1, 4)
+        weights = np.zeros(n * k * g)
+        weights[(row * (k * g) + column).ravel()] = np.broadcast_to(
+            _bspline_weights(positions - base)[:, None, :], row.shape).ravel()
+        return weights.reshape(n, k, g)
 
     def grid(self, xs: np.ndarray, ys: np.ndarray, hw: int) -> np.ndarray:
         """(len(ys), len(xs), 2 hw + 1, 2 hw + 1) windows of the right image centred on every (x, y) of the grid
@@ -909,19 +948,48 @@ class _Resampler:
         return out.reshape(len(ys), 2 * hw + 1, len(xs), 2 * hw + 1).transpose(0, 2, 1, 3)
 
 
-def _ncc_around(resampler: _Resampler, template: np.ndarray, mask, x: float, y: float, two_d: bool,
+def _ncc_around(resampler: _Resampler, template: "_TemplateNCC", x: float, y: float, two_d: bool,
                 h: float) -> np.ndarray:
     """NCC of the template at (x, y) + h {-1, 0, 1}^2 (or h {-1, 0, 1} x {0}) of the right image.
 
     The same weighted NCC as ``cv2.matchTemplate(..., TM_CCOEFF_NORMED, mask)`` (products weighted by
     ``mask**2``, means by ``mask``), evaluated for the 9 (or 3) resampled windows at once, in float64.
     """
-    hw = template.shape[0] // 2
+    hw = template.hw
     offsets_v = np.array((-h, 0.0, h) if two_d else (0.0,))
     patches = resampler.grid(x + np.array((-h, 0.0, h)), y + offsets_v, hw)
     n_v = len(offsets_v)
-    ncc = _weighted_ncc_of_patches(patches.reshape(n_v * 3, 2 * hw + 1, 2 * hw + 1), template, mask)
-    return _valid_ncc(ncc.reshape(n_v, 3))
+    return _valid_ncc(template.ncc(patches.reshape(n_v * 3, -1)).reshape(n_v, 3))
+
+
+class _TemplateNCC:
+    """The template's side of :func:`_weighted_ncc_of_patches`, computed once per match for the refinement.
+
+    Per window: ``sum M^2 (T - a)(P - b)`` and ``sum M^2 (P - b)^2`` expanded into products of P with fixed
+    vectors (one matrix product for all windows), instead of forming ``M (P - b)`` window by window. Agrees with
+    the reference to ~1e-12 (grey levels are O(100), textured windows have variances >= ``MIN_TEXTURE^2``).
+    """
+
+    FLAT = 1e-12  # a window whose weighted variance is below this times its weighted mean square is flat (NaN)
+
+    def __init__(self, template: np.ndarray, mask):
+        self.hw = template.shape[0] // 2
+        T = template.astype(np.float64).ravel()
+        M = np.ones_like(T) if mask is None else mask.astype(np.float64).ravel()
+        m_sum = M.sum()
+        t = M * (T - (M @ T) / m_sum)                                            # M (T - a)
+        self.MM = M * M
+        self.V = np.column_stack([M / m_sum, M * t, self.MM])
+        self.mt_sum, self.mm_sum, self.tt = float(M @ t), float(self.MM.sum()), float(t @ t)
+
+    def ncc(self, P: np.ndarray) -> np.ndarray:
+        """(n,) NCC of the template against the (n, (2 hw + 1)^2) windows ``P`` (NaN when flat)."""
+        s = P @ self.V
+        b = s[:, 0]                                                              # the windows' weighted means
+        square = (P * P) @ self.MM
+        qq = square - 2.0 * b * s[:, 2] + b * b * self.mm_sum                   # sum M^2 (P - b)^2
+        qq[~(qq > self.FLAT * square)] = np.nan
+        return (s[:, 1] - b * self.mt_sum) / np.sqrt(qq * self.tt)
 
 
 def _weighted_ncc_of_patches(patches: np.ndarray, template: np.ndarray, mask) -> np.ndarray:

@@ -876,7 +876,7 @@ def sliding_reference(strip: np.ndarray, template: np.ndarray, mask) -> np.ndarr
                                    .reshape(n_r, n_c))
 
 
-@pytest.mark.parametrize("window, sigma", [(15, 15 / 4), (9, 9 / 4), (15, 0.0)])
+@pytest.mark.parametrize("window, sigma", [(15, 15 / 4), (9, 9 / 4), (11, 11 / 4), (13, 13 / 4), (15, 0.0)])
 def test_weighted_sums_ncc_equals_the_float64_reference_and_opencv(motorcycle, window, sigma):
     """On real Motorcycle texture: the separable NCC agrees with the float64 reference to 5e-6 (float32 storage of
     the means and the correlation) and with OpenCV's masked TM_CCOEFF_NORMED to 5e-4 (OpenCV's own float32 DFTs are
@@ -951,7 +951,8 @@ def test_pair_sums_of_other_images_are_refused(motorcycle):
     assert exc.value.field == "sums"
     assert sums.get("right", 15, 15 / 4) is not None and sums.get("right", 15, 2.0) is None
     h, w = motorcycle["left"].shape[:2]
-    assert sums.memory_bytes() == sum(4 * h * w + 2 * 4 * (h - 2 * hw) * (w - 2 * hw) for hw in (7, 7, 4))
+    spline = 8 * (h + 2 * stereo_match._Resampler.PAD) * (w + 2 * stereo_match._Resampler.PAD)  # float64 coefficients
+    assert sums.memory_bytes() == sum(4 * h * w + 2 * 4 * (h - 2 * hw) * (w - 2 * hw) for hw in (7, 7, 4)) + spline
 
 
 @pytest.mark.parametrize("centre", [(40, 30), (7, 7), (72, 52)])
@@ -974,5 +975,92 @@ def test_resampled_windows_are_scipys_cubic_spline(centre):
         for a, y in enumerate(ys):
             for b, x in enumerate(xs):
                 rows, cols = np.meshgrid(y - resampler.r0 + g, x - resampler.c0 + g, indexing="ij")
+                expected = ndimage.map_coordinates(coeffs, [rows, cols], order=3, mode="mirror", prefilter=False)
+                np.testing.assert_allclose(windows[a, b], expected, rtol=0, atol=1e-9)
+
+
+# ---- the fast paths of the match, against their plain references -------------------------
+
+
+def test_template_ncc_equals_the_float64_reference_also_for_flat_windows():
+    """The refinement's expanded NCC (one matrix product for all windows) equals _weighted_ncc_of_patches to 1e-10;
+    a flat window is NaN in both (then -1 through _valid_ncc)."""
+    rng = np.random.default_rng(SEED)
+    mask = stereo_match.gaussian_mask(15, 15 / 4)
+    template = rng.uniform(20, 230, (15, 15)).astype(np.float32)
+    patches = rng.uniform(0, 255, (9, 15, 15))
+    patches[3] = 117.0                                             # flat: saturated or blank
+    patches[5] = 0.2 * patches[5] + template                       # correlated: a high score
+    reference = stereo_match._weighted_ncc_of_patches(patches, template, mask)
+    got = stereo_match._TemplateNCC(template, mask).ncc(patches.reshape(9, -1))
+    assert np.isnan(got[3]) and not np.isfinite(reference[3])
+    keep = np.arange(9) != 3
+    np.testing.assert_allclose(got[keep], reference[keep], rtol=0, atol=1e-10)
+    assert got[5] > 0.9
+
+
+def test_quadratic_peak_closed_form_equals_the_linear_algebra():
+    """The 2 x 2 closed form gives the step -H^-1 g, [(-H)^-1]_uu and the peak value that np.linalg gives."""
+    rng = np.random.default_rng(SEED)
+    u, v = np.meshgrid([-1.0, 0.0, 1.0], [-1.0, 0.0, 1.0])
+    for _ in range(50):
+        du, dv = rng.uniform(-0.5, 0.5, 2)
+        a, b, c = rng.uniform(0.05, 0.3), rng.uniform(0.05, 0.3), rng.uniform(-0.04, 0.04)
+        f = 0.95 - a * (u - du) ** 2 - b * (v - dv) ** 2 - c * (u - du) * (v - dv)
+        step, c_uu, rho = stereo_match._quadratic_peak(f, 0.95)
+        H = np.array([[f[1, 2] - 2 * f[1, 1] + f[1, 0], 0.25 * (f[2, 2] - f[2, 0] - f[0, 2] + f[0, 0])],
+                      [0.25 * (f[2, 2] - f[2, 0] - f[0, 2] + f[0, 0]), f[2, 1] - 2 * f[1, 1] + f[0, 1]]])
+        g = np.array([0.5 * (f[1, 2] - f[1, 0]), 0.5 * (f[2, 1] - f[0, 1])])
+        np.testing.assert_allclose(step, -np.linalg.solve(H, g), rtol=0, atol=1e-12)
+        np.testing.assert_allclose(step, (du, dv), rtol=0, atol=1e-12)     # a quadratic: the fit is exact
+        assert c_uu == pytest.approx(np.linalg.inv(-H)[0, 0], rel=1e-12)
+        assert rho == pytest.approx(min(1.0, f[1, 1] + 0.5 * g @ step), abs=1e-14)
+    with pytest.raises(GeometryError, match="not a 2D maximum"):
+        stereo_match._quadratic_peak(0.9 - 0.1 * u ** 2, 0.9)         # a ridge along v: undetermined
+
+
+def test_ambiguity_is_the_best_sample_outside_the_peak_lobe():
+    """_check_ambiguity returns the largest profile value outside the monotone lobe around the peak (the plain
+    definition, computed here with masks), on random profiles."""
+    rng = np.random.default_rng(SEED)
+    for _ in range(300):
+        profile = np.round(rng.uniform(-1, 1, int(rng.integers(3, 40))), 2)   # ties included
+        j = int(np.argmax(profile))
+        lo = hi = j
+        while lo > 0 and profile[lo - 1] < profile[lo]:
+            lo -= 1
+        while hi < len(profile) - 1 and profile[hi + 1] < profile[hi]:
+            hi += 1
+        outside = (np.arange(len(profile)) < lo) | (np.arange(len(profile)) > hi)
+        expected = float(profile[outside].max()) if outside.any() else -1.0
+        score = float(profile[j])
+        if score <= 0:
+            continue
+        try:
+            assert stereo_match._check_ambiguity(profile, j, score, 0, 1.0) == expected
+        except GeometryError:
+            assert expected / score > 1.0
+        if expected / score > 0.5:
+            with pytest.raises(GeometryError, match=f"second peak {expected:.3f} at disparity "
+                                                   f"{-int(np.flatnonzero(outside & (profile == expected))[0])} px"):
+                stereo_match._check_ambiguity(profile, j, score, 0, 0.5)
+
+
+def test_whole_image_resampler_is_scipys_spline_of_the_whole_image():
+    """The pair's resampler (coefficients of the whole right image, made once) equals map_coordinates on the whole
+    image's spline, near the border too."""
+    from scipy import ndimage
+
+    rng = np.random.default_rng(6)
+    image = rng.uniform(0, 255, (50, 70)).astype(np.float32)
+    resampler = stereo_match._Resampler.whole_image(image)
+    coeffs = ndimage.spline_filter(image.astype(np.float64), order=3, mode="mirror")
+    g = np.arange(-4, 5)
+    for x0, y0 in ((35.3, 25.7), (5.2, 5.9), (64.6, 44.1)):
+        xs, ys = x0 + np.array([-0.5, 0.0, 0.5]), y0 + np.array([-0.5, 0.0, 0.5])
+        windows = resampler.grid(xs, ys, 4)
+        for a, y in enumerate(ys):
+            for b, x in enumerate(xs):
+                rows, cols = np.meshgrid(y + g, x + g, indexing="ij")
                 expected = ndimage.map_coordinates(coeffs, [rows, cols], order=3, mode="mirror", prefilter=False)
                 np.testing.assert_allclose(windows[a, b], expected, rtol=0, atol=1e-9)
