@@ -25,6 +25,7 @@ gives ``dX = -(A'WA)^-1 A'W B dp`` = ``J_pose dp``.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -212,7 +213,7 @@ def _gauss_newton(K, R, c, uv, w, X, max_iter, angle_deg):
 
 def _project(K, R, c, X):
     """Pixels (n, 2) and depths z_cam (n,) of X in each camera."""
-    p = np.einsum("nij,nkj,nk->ni", K, R, X - c)
+    p = np.einsum("nij,nj->ni", K, np.einsum("nkj,nk->nj", R, X - c))      # K R' (X - c), two plain products
     z = p[:, 2]
     with np.errstate(divide="ignore", invalid="ignore"):
         return p[:, :2] / z[:, None], z
@@ -224,7 +225,7 @@ def _jacobian_point(K, R, c, X, uv, z):
     D = np.zeros((n, 2, 3))
     D[:, 0, 0] = D[:, 1, 1] = 1.0 / z
     D[:, :, 2] = -uv / z[:, None]
-    return np.einsum("nij,njk,nlk->nil", D, K, R)
+    return (D @ K) @ R.transpose(0, 2, 1)
 
 
 def _jacobian_pose(A, X_minus_c):
@@ -250,13 +251,22 @@ def _midpoint(directions, c):
 def _max_angle_deg(vectors):
     """Largest angle between any two of the (n, 3) vectors, degrees."""
     u = vectors / np.sqrt((vectors * vectors).sum(axis=1))[:, None]
-    i, j = np.triu_indices(len(u), 1)
+    i, j = _pairs(len(u))
     a, b = u[i], u[j]
     cross = a[:, _NEXT] * b[:, _PREV] - a[:, _PREV] * b[:, _NEXT]       # a x b, the products np.cross forms
     return float(np.degrees(np.arctan2(np.sqrt((cross * cross).sum(axis=1)), (a * b).sum(axis=1))).max())
 
 
 _NEXT, _PREV = np.array([1, 2, 0]), np.array([2, 0, 1])
+
+
+@functools.lru_cache(maxsize=64)
+def _pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Indices (i, j), i < j, of every pair of n rays (``np.triu_indices(n, 1)``, made once per n)."""
+    i, j = np.triu_indices(n, 1)
+    i.setflags(write=False)
+    j.setflags(write=False)
+    return i, j
 
 
 def _require_in_front(z, where, subject="the point is behind camera {i}"):

@@ -239,14 +239,16 @@ def get_images(db: Database, image_ids: list[int]) -> list[dict]:
 
 PAIR_SQL = """
 SELECT pair.*, drive.name AS drive_name, drive.project_id, drive.time_scale, drive.time_origin_s,
+       project.origin_lat_deg, project.origin_lon_deg, project.origin_h_m,
        li.pose_id AS left_pose_id, li.camera_id AS left_camera_id, lp.created_at AS left_pose_created_at,
        ri.pose_id AS right_pose_id, ri.camera_id AS right_camera_id, rp.created_at AS right_pose_created_at
-FROM pair JOIN drive ON drive.id = pair.drive_id
+FROM pair JOIN drive ON drive.id = pair.drive_id JOIN project ON project.id = drive.project_id
 JOIN image li ON li.id = pair.left_image_id JOIN pose lp ON lp.id = li.pose_id
 JOIN image ri ON ri.id = pair.right_image_id JOIN pose rp ON rp.id = ri.pose_id
 """
-"""A pair with its drive's name, project and time scale, and each image's current pose and camera row ids (what
-names a camera's current state: pose and camera rows never change, a new pose is a new row). Both backends."""
+"""A pair with its drive's name, project (and the project's origin: project rows never change) and time scale,
+and each image's current pose and camera row ids (what names a camera's current state: pose and camera rows never
+change, a new pose is a new row). Both backends."""
 
 
 def get_pair(db: Database, pair_id: int) -> dict | None:

@@ -7,6 +7,7 @@ its attitude both as roll/pitch/yaw and omega/phi/kappa (README "Conventions").
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -40,8 +41,20 @@ def time_json(t_s: float, scale: str, origin_s: int, source: str | None) -> dict
 
 
 def project_frame(store: Store, project_id: int) -> LocalFrame:
+    """The project's ENU frame (made once per origin and process: a LocalFrame is immutable)."""
     p = store.get_project(project_id)
-    return LocalFrame(p["origin_lat_deg"], p["origin_lon_deg"], p["origin_h_m"])
+    return _local_frame(float(p["origin_lat_deg"]), float(p["origin_lon_deg"]), float(p["origin_h_m"]))
+
+
+def pair_frame(pair_row: dict) -> LocalFrame:
+    """The ENU frame of a pair row from ``store.get_pair`` (which carries its project's origin): no second query."""
+    return _local_frame(float(pair_row["origin_lat_deg"]), float(pair_row["origin_lon_deg"]),
+                        float(pair_row["origin_h_m"]))
+
+
+@functools.lru_cache(maxsize=256)
+def _local_frame(lat_deg: float, lon_deg: float, h_m: float) -> LocalFrame:
+    return LocalFrame(lat_deg, lon_deg, h_m)
 
 
 def counts(store: Store) -> dict[str, int]:
@@ -129,7 +142,7 @@ def pair_json(store: Store, pair_id: int, crs: str | None = None) -> dict:
     row = store.get_pair(check_id(pair_id, "pair_id"))
     if row is None:
         raise NotFoundError(f"no pair with id {pair_id}", "pair_id")
-    frame = project_frame(store, row["project_id"])
+    frame = pair_frame(row)
     left = image_json(store, row["left_image_id"], frame, crs)
     right = image_json(store, row["right_image_id"], frame, crs)
     T_left_from_right = np.linalg.inv(np.array(left["T_enu_from_cam"])) @ np.array(right["T_enu_from_cam"])

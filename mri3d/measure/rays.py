@@ -22,10 +22,10 @@ import numpy as np
 
 from mri3d.adjustment.errors import DegenerateGeometry, InvalidInput
 from mri3d.adjustment.intersection import Intersection, intersect
-from mri3d.catalog import check_id, project_frame
+from mri3d.catalog import check_id, pair_frame, project_frame
 from mri3d.db.store import SUFFIXES, Store
 from mri3d.errors import GeometryError, InputError, NotFoundError, StorageError
-from mri3d.frames.geodesy import LocalFrame, crs_from_geodetic, transformation_description
+from mri3d.frames.geodesy import LocalFrame, crs_from_geodetic, geodetic_from_ecef, transformation_description
 from mri3d.frames.rotations import skew
 from mri3d.measure.cache import CAMERAS, GRAY_IMAGES, MATCH_SUMS, RECTIFIED_PAIRS
 from mri3d.vision.rectification import PairRectification, rectification_for_pair, undistorted_pixels
@@ -220,7 +220,7 @@ def measure_in_pair(store: Store, pair_id: int, left_px, right_px=None, sigma_px
                         @ (result.X - left.T_enu_from_cam[:3, 3]))[2])
     extra.update(right_px=uv_right.tolist(), y_parallax_px=y_parallax_px,
                  y_parallax_m=y_parallax_px * depth_rect / rect.K_rect[1, 1], sigma_px=sigma, pair_id=row["id"])
-    return PointMeasurement(result.X, result, [left, right], project_frame(store, left.project_id), extra)
+    return PointMeasurement(result.X, result, [left, right], pair_frame(row), extra)
 
 
 def pair_rectification(left: StoredCamera, right: StoredCamera) -> PairRectification:
@@ -393,10 +393,11 @@ def crs_jacobian(frame: LocalFrame, X_enu: np.ndarray, crs: str, step_m: float =
 def point_json(p: PointMeasurement, crs: str | None = None) -> dict:
     """The JSON answer for a measured point (README "Measuring"); ``crs`` adds coordinates and covariance there."""
     r = p.result
-    lat, lon, h = p.frame.geodetic_from_enu(p.X_enu[None])[0]
+    ecef = p.frame.ecef_from_enu(p.X_enu[None])
+    lat, lon, h = geodetic_from_ecef(ecef)[0]
     R = p.frame.R_ecef_from_enu
     position = {"lat_deg": float(lat), "lon_deg": float(lon), "h_m": float(h),
-                "ecef_m": p.frame.ecef_from_enu(p.X_enu[None])[0].tolist(), "enu_m": p.X_enu.tolist()}
+                "ecef_m": ecef[0].tolist(), "enu_m": p.X_enu.tolist()}
     extra_cov = {}
     if crs:
         position["crs"] = crs
