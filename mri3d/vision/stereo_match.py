@@ -305,9 +305,9 @@ def gaussian_factor(window_px: int, weight_sigma_px: float) -> np.ndarray:
 
 
 DIRECT_CORRELATION_MAX_HW = 5
-"""Windows up to 11 x 11 px are correlated with ``cv2.filter2D`` (direct, about twice as fast as matchTemplate there;
-OpenCV switches float32 filter2D to DFTs at 130 kernel pixels, 13 x 13), larger ones with ``cv2.matchTemplate``: the same
-sums, in float32."""
+"""Windows up to 11 x 11 px are correlated with ``cv2.filter2D`` (direct, about twice as fast as matchTemplate
+there; OpenCV switches float32 filter2D to DFTs at 130 kernel pixels, 13 x 13), larger ones with
+``cv2.matchTemplate``: the same sums, in float32."""
 
 FLAT_WINDOW_VARIANCE = 1e-10
 """A window whose weighted variance is below this times (grey-level range of its region)^2 is flat: no match."""
@@ -377,7 +377,8 @@ class WeightedSums:
         wt = self._W_flat * t
         region, kernel = self.region32[i0:i1 + 2 * hw, j0:j1 + 2 * hw], wt.astype(np.float32).reshape(self.W.shape)
         if hw <= DIRECT_CORRELATION_MAX_HW:    # OpenCV filters small kernels directly, matchTemplate goes through DFTs
-            c = cv2.filter2D(region, cv2.CV_32F, kernel, anchor=(hw, hw), borderType=cv2.BORDER_CONSTANT)[hw:-hw, hw:-hw]
+            c = cv2.filter2D(region, cv2.CV_32F, kernel, anchor=(hw, hw),
+                             borderType=cv2.BORDER_CONSTANT)[hw:-hw, hw:-hw]
         else:
             c = cv2.matchTemplate(region, kernel, cv2.TM_CCORR)
         t2 = float(wt @ t)                                                  # sum W (T - a)^2
