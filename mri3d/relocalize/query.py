@@ -354,7 +354,7 @@ def relocalize(store: Store, image_bytes, camera: dict | None = None, prior: dic
     if allowed is not None and not allowed:
         raise GeometryError(f"no stored image within {prior.get('radius_m', PRIOR_RADIUS_M):g} m of the prior "
                             f"position ({prior_source}); pass no prior to search everywhere", "prior")
-    hits = index_for(store).search(vlad(desc), retrieve, allowed)
+    hits = index_for(store, save=False).search(vlad(desc), retrieve, allowed)  # a request does not write it
     if not hits:
         raise GeometryError("no stored image has a retrieval vector (run `mri3d index`)", "photo")
     project_id = load_camera(store, hits[0][0]).project_id

@@ -16,7 +16,7 @@ keyed by image id (exact search; 32 KB per image) and is cached per database unt
 are added. It is also kept on disk beside the image files (``<images_dir>/retrieval/``,
 written whole to a temporary name and renamed): a new process (a restarted server, a
 command) reads it instead of decoding every vector from the database, adds the vectors
-stored since, and rewrites it; it is rebuilt from the database when a vector it holds is
+stored since, and rewrites it (a relocalisation request only adds them in memory); it is rebuilt from the database when a vector it holds is
 gone, when its ids or first and last vectors disagree with the database, or when it cannot
 be read. ``mri3d ingest`` and ``mri3d index`` bring it up to date when they finish.
 """
@@ -121,16 +121,19 @@ _lock = threading.Lock()
 SAVED_FOLDER = "retrieval"
 
 
-def index_for(store) -> RetrievalIndex:
+def index_for(store, save: bool = True) -> RetrievalIndex:
     """The database's retrieval index: cached per process until vectors are added or removed, read from its
-    saved copy (and brought up to date) when this process has none."""
+    saved copy (and brought up to date) when this process has none. ``save``: also rewrite the saved copy when it
+    was behind (commands, a server's start); a request passes False, so that a worker which meets new vectors
+    adds them in memory and does not spend its answer's time writing the whole index (``mri3d ingest`` and
+    ``mri3d index``, which stored them, update the saved copy)."""
     key = store.location  # the SQLite file or the PostgreSQL URL: one index per database and process
     gen = store.retrieval_generation()
     with _lock:
         hit = _cache.get(key)
         if hit is not None and hit[0] == gen:
             return hit[1]
-    index = _saved_or_built(store)
+    index = _saved_or_built(store, save)
     with _lock:
         _cache[key] = (gen, index)
     return index
@@ -148,7 +151,7 @@ def _digest(ids: np.ndarray) -> str:
     return hashlib.sha256(np.ascontiguousarray(ids, np.int64).tobytes()).hexdigest()
 
 
-def _saved_or_built(store) -> RetrievalIndex:
+def _saved_or_built(store, save: bool) -> RetrievalIndex:
     ids = store.retrieval_ids(VOCABULARY_NAME)
     index = _read_saved(store, ids)
     if index is not None and index.size == len(ids):
@@ -157,7 +160,8 @@ def _saved_or_built(store) -> RetrievalIndex:
         index = RetrievalIndex(*store.retrieval_vectors(VOCABULARY_NAME))
     else:  # the saved one holds a subset of today's ids: add the others
         index.add(*store.retrieval_vectors(VOCABULARY_NAME, np.setdiff1d(ids, index.ids())))
-    _write_saved(store, index)
+    if save:
+        _write_saved(store, index)
     return index
 
 

@@ -132,3 +132,21 @@ def test_two_databases_sharing_an_image_folder_keep_their_own_index(tmp_path, mo
             calls = _counting(monkeypatch, store)
             assert index_for(store).size == images and None not in calls
             monkeypatch.undo()
+
+
+def test_a_request_adds_new_vectors_in_memory_and_leaves_the_saved_copy_to_ingest(store, tmp_path):
+    """index_for(save=False), as a relocalisation request calls it, answers with every stored vector but does not
+    rewrite the saved copy; a command (save=True) then brings the copy up to date."""
+    _restart()
+    index_for(store)                                # saved with the first 6 pairs
+    index_path, meta_path = saved_paths(store)
+    before = (index_path.read_bytes(), meta_path.read_text())
+    ingest(store, load_manifest(_manifest(tmp_path, 10)))   # 4 more pairs, stored by a library call
+    index_path.write_bytes(before[0])                # as if that ingest had not refreshed the saved copy
+    meta_path.write_text(before[1])
+    _restart()
+    in_memory = index_for(store, save=False)
+    assert in_memory.size == 20
+    assert (index_path.read_bytes(), meta_path.read_text()) == before
+    _restart()
+    assert index_for(store).size == 20 and json.loads(meta_path.read_text())["images"] == 20
