@@ -16,12 +16,14 @@ skipped when the binaries are missing), measured in ONE run per backend: ``/heal
 (one kept-alive connection, sequential), ``/measure/point`` with automatic matching p50 with one client over
 a fixed seeded set of pixels on the stored pairs (after a warm-up: the workers' caches filled), then
 requests/s with 8 clients for both (wrk with a Lua script when installed, else Python keep-alive threads;
-the JSON says which). Targets (issue 14): measure p50 / health p50 <= 2, measure requests/s with 8 clients
-on 2 workers >= 500. The http section writes its own file (``--http-out``, measure_http.json). Run from the
-repository root:
+the JSON says which), in ``--rounds`` alternating rounds (latencies pooled, requests/s the rounds' median: the
+machines are shared, and a noisy spell then hits health and measure alike). Targets (issue 14): measure p50 /
+health p50 <= 2, measure requests/s with 8 clients on 2 workers >= 500. The http section writes its own file
+(``--http-out``, measure_http.json). Run from the repository root:
 
     python bench/measure.py [--sections karlsruhe,middlebury,http] [--points 40] [--out bench/results/measure.json]
                             [--http-out bench/results/measure_http.json] [--backends sqlite,postgresql]
+                            [--workers 2] [--threads 4] [--rounds 3]
 """
 
 from __future__ import annotations
@@ -143,46 +145,61 @@ TARGET_P50_RATIO = 2.0
 TARGET_MEASURE_RPS = 500.0
 
 
-def http_section(work: Path, backend_name: str, workers: int, single: int, duration_s: float) -> dict:
-    """/health and /measure/point over HTTP on one server: p50 with one client, requests/s with 8 clients."""
+def http_section(work: Path, backend_name: str, workers: int, threads: int, single: int, duration_s: float,
+                 rounds: int) -> dict:
+    """/health and /measure/point over HTTP on one server: p50 with one client, requests/s with 8 clients.
+
+    ``rounds`` alternating rounds (health then measure, one client then 8), so that a noisy spell of the shared
+    machine hits both: the latencies are pooled over the rounds, the requests/s are the rounds' medians."""
     with backend(backend_name, work) as (db, images_dir):
         if db is None:
             return {"skipped": images_dir}
-        server = Server(db, images_dir, workers=workers, log=work / f"serve-{backend_name}.log")
+        server = Server(db, images_dir, workers=workers, threads=threads, log=work / f"serve-{backend_name}.log")
         try:
             calls = measure_calls()
             warm_up(server, calls, workers)  # both workers decode and rectify every pair and make its sums
             python_throughput(server, calls, 8, 2.0)  # and run every path once
-            h_times, _ = sequential(server, [HEALTH] * single)
-            m_times, m_status = [], []
-            while len(m_times) < single:
-                t, st = sequential(server, calls)
-                m_times += t
-                m_status += st
-            answered = [t for t, st in zip(m_times, m_status) if st == 200]
-            h_tp = throughput(server, [HEALTH], 8, duration_s)
-            m_tp = throughput(server, calls, 8, duration_s)
+            h_times, m_times, m_status, h_tps, m_tps = [], [], [], [], []
+            for k in range(rounds):
+                h_times += sequential(server, [HEALTH] * max(single // rounds, 1))[0]
+                target = len(m_times) + max(single // rounds, 1)
+                while len(m_times) < target:
+                    t, st = sequential(server, calls)
+                    m_times += t
+                    m_status += st
+                h_tps.append(throughput(server, [HEALTH], 8, duration_s))
+                m_tps.append(throughput(server, calls, 8, duration_s))
+                print(f"[bench] HTTP {backend_name} round {k + 1}: 8 clients health "
+                      f"{h_tps[-1]['requests_per_s']:.0f}/s, measure {m_tps[-1]['requests_per_s']:.0f}/s",
+                      file=sys.stderr)
         finally:
             server.stop()
     h50, m50 = float(np.median(h_times)), float(np.median(m_times))
+    answered = [t for t, st in zip(m_times, m_status) if st == 200]
+    h_rps = float(np.median([r["requests_per_s"] for r in h_tps]))
+    m_rps = float(np.median([r["requests_per_s"] for r in m_tps]))
     out = {
-        "backend": backend_name, "workers": workers, "threads": 4,
+        "backend": backend_name, "workers": workers, "threads": threads, "rounds": rounds,
         "measure_requests": f"{len(calls)} seeded left pixels (10 pairs x 20, u 40-1300, v 40-330), automatic "
                             "matching; cycled",
         "single_client": {"health_ms": percentiles_ms(h_times), "measure_ms": percentiles_ms(m_times),
                           "measure_answered_200_ms": percentiles_ms(answered),
                           "measure_statuses": {str(k): m_status.count(k) for k in sorted(set(m_status))}},
-        "clients_8": {"health": h_tp, "measure": m_tp},
+        "clients_8": {"health": h_tps[len(h_tps) // 2] if rounds % 2 else h_tps[0],
+                      "measure": m_tps[len(m_tps) // 2] if rounds % 2 else m_tps[0],
+                      "health_requests_per_s_by_round": [r["requests_per_s"] for r in h_tps],
+                      "measure_requests_per_s_by_round": [r["requests_per_s"] for r in m_tps],
+                      "health_requests_per_s_median": h_rps, "measure_requests_per_s_median": m_rps},
         "ratio_measure_p50_over_health_p50": m50 / h50,
         "ratio_measure_answered_p50_over_health_p50": float(np.median(answered)) / h50 if answered else None,
-        "measure_requests_per_s_8_clients": m_tp["requests_per_s"],
+        "measure_requests_per_s_8_clients": m_rps,
         "targets": {"p50_ratio_max": TARGET_P50_RATIO, "measure_requests_per_s_min": TARGET_MEASURE_RPS},
     }
     out["meets_p50_ratio"] = out["ratio_measure_p50_over_health_p50"] <= TARGET_P50_RATIO
-    out["meets_requests_per_s"] = m_tp["requests_per_s"] >= TARGET_MEASURE_RPS
+    out["meets_requests_per_s"] = m_rps >= TARGET_MEASURE_RPS
     print(f"[bench] HTTP {backend_name}: health p50 {h50 * 1e3:.2f} ms, measure p50 {m50 * 1e3:.2f} ms "
-          f"(ratio {m50 / h50:.2f}); 8 clients: health {h_tp['requests_per_s']:.0f}/s, measure "
-          f"{m_tp['requests_per_s']:.0f}/s ({m_tp['tool']})", file=sys.stderr)
+          f"(ratio {m50 / h50:.2f}); 8 clients (median of {rounds} rounds): health {h_rps:.0f}/s, measure "
+          f"{m_rps:.0f}/s ({m_tps[0]['tool']})", file=sys.stderr)
     return out
 
 
@@ -199,6 +216,8 @@ def main() -> int:
                         help="comma-separated: karlsruhe, middlebury, http")
     parser.add_argument("--backends", default="sqlite,postgresql", help="HTTP section: sqlite, postgresql")
     parser.add_argument("--workers", type=int, default=2, help="HTTP section: mri3d serve --workers")
+    parser.add_argument("--threads", type=int, default=4, help="HTTP section: mri3d serve --threads (its default)")
+    parser.add_argument("--rounds", type=int, default=3, help="HTTP section: alternating rounds")
     parser.add_argument("--single", type=int, default=400, help="HTTP section: sequential requests per endpoint")
     parser.add_argument("--duration", type=float, default=10.0, help="HTTP section: seconds per 8-client run")
     args = parser.parse_args()
@@ -223,7 +242,8 @@ def main() -> int:
         outputs.append((Path(args.out), result))
     if "http" in sections:
         result = header()
-        result["http"] = {name: http_section(work, name, args.workers, args.single, args.duration)
+        result["http"] = {name: http_section(work, name, args.workers, args.threads, args.single, args.duration,
+                                           args.rounds)
                           for name in args.backends.split(",")}
         outputs.append((Path(args.http_out), result))
     for path, result in outputs:
