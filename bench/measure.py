@@ -59,6 +59,7 @@ from bench.http_server import (  # noqa: E402
     percentiles_ms,
     provenance,
     python_throughput,
+    request,
     sequential,
     throughput,
     warm_up,
@@ -145,6 +146,28 @@ TARGET_P50_RATIO = 2.0
 TARGET_MEASURE_RPS = 500.0
 
 
+def outcome_kinds(server: Server, calls: list[tuple[str, str, bytes]]) -> list[str]:
+    """Each call's outcome once: "answered", or its refusal's short reason (:func:`reason_key`)."""
+    conn = server.connect()
+    kinds = []
+    for method, path, body in calls:
+        status, data, _ = request(conn, method, path, body)
+        kinds.append("answered" if status == 200 else reason_key(json.loads(data).get("detail", str(status))))
+    conn.close()
+    return kinds
+
+
+def by_outcome(times: list[float], kinds: list[str], p50: float) -> dict:
+    """Single-client latencies (cycled through the calls in order) grouped by outcome: n, p50 (ms) and how many of
+    them are at most the overall p50 ``p50`` (s): which refusals the median request is made of."""
+    groups: dict[str, list[float]] = {}
+    for k, t in enumerate(times):
+        groups.setdefault(kinds[k % len(kinds)], []).append(t)
+    return {kind: {"n": len(v), "p50_ms": float(np.median(v)) * 1e3,
+                   "at_most_overall_p50": int(sum(t <= p50 for t in v))}
+            for kind, v in sorted(groups.items(), key=lambda kv: float(np.median(kv[1])))}
+
+
 def http_section(work: Path, backend_name: str, workers: int, threads: int, single: int, duration_s: float,
                  rounds: int) -> dict:
     """/health and /measure/point over HTTP on one server: p50 with one client, requests/s with 8 clients.
@@ -159,6 +182,7 @@ def http_section(work: Path, backend_name: str, workers: int, threads: int, sing
             calls = measure_calls()
             warm_up(server, calls, workers)  # both workers decode and rectify every pair and make its sums
             python_throughput(server, calls, 8, 2.0)  # and run every path once
+            kinds = outcome_kinds(server, calls)
             h_times, m_times, m_status, h_tps, m_tps = [], [], [], [], []
             for k in range(rounds):
                 h_times += sequential(server, [HEALTH] * max(single // rounds, 1))[0]
@@ -190,6 +214,7 @@ def http_section(work: Path, backend_name: str, workers: int, threads: int, sing
                       "health_requests_per_s_by_round": [r["requests_per_s"] for r in h_tps],
                       "measure_requests_per_s_by_round": [r["requests_per_s"] for r in m_tps],
                       "health_requests_per_s_median": h_rps, "measure_requests_per_s_median": m_rps},
+        "measure_p50_ms_by_outcome": by_outcome(m_times, kinds, m50),
         "ratio_measure_p50_over_health_p50": m50 / h50,
         "ratio_measure_answered_p50_over_health_p50": float(np.median(answered)) / h50 if answered else None,
         "measure_requests_per_s_8_clients": m_rps,
