@@ -41,15 +41,14 @@ def time_json(t_s: float, scale: str, origin_s: int, source: str | None) -> dict
 
 
 def project_frame(store: Store, project_id: int) -> LocalFrame:
-    """The project's ENU frame (made once per origin and process: a LocalFrame is immutable)."""
-    p = store.get_project(project_id)
-    return _local_frame(float(p["origin_lat_deg"]), float(p["origin_lon_deg"]), float(p["origin_h_m"]))
+    """The project's ENU frame."""
+    return pair_frame(store.get_project(project_id))
 
 
-def pair_frame(pair_row: dict) -> LocalFrame:
-    """The ENU frame of a pair row from ``store.get_pair`` (which carries its project's origin): no second query."""
-    return _local_frame(float(pair_row["origin_lat_deg"]), float(pair_row["origin_lon_deg"]),
-                        float(pair_row["origin_h_m"]))
+def pair_frame(row: dict) -> LocalFrame:
+    """The ENU frame of a row with a project's origin columns: a project row, or a pair row from
+    ``store.get_pair`` (which carries them: no second query). Made once per origin and process (immutable)."""
+    return _local_frame(float(row["origin_lat_deg"]), float(row["origin_lon_deg"]), float(row["origin_h_m"]))
 
 
 @functools.lru_cache(maxsize=256)

@@ -18,7 +18,8 @@ written whole to a temporary name and renamed): a new process (a restarted serve
 command) reads it instead of decoding every vector from the database, adds the vectors
 stored since, and rewrites it (a relocalisation request only adds them in memory); it is
 rebuilt from the database when a vector it holds is gone, when its ids or first and last
-vectors disagree with the database, or when it cannot be read. ``mri3d ingest`` and ``mri3d index`` bring it up to date when they finish.
+vectors disagree with the database, or when it cannot be read. ``mri3d ingest`` and
+``mri3d index`` bring it up to date when they finish.
 """
 
 from __future__ import annotations
