@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 from collections import Counter
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -185,13 +186,22 @@ class Ingestor:
 
     def store_exposure(self, exposure: Exposure) -> bool:
         """Store one exposure whole; True if stored now, False if it was there already."""
-        if self._already_stored(exposure):
-            return False
-        poses = self._poses(exposure)
-        files = {}
-        for name, path in exposure.images.items():
-            files[name] = read_image_file(path, self.source.rig.cameras[name].camera.size_px)
-        prepared = self._prepare_features(files, poses) if self.features else None
+        poses = self._plan(exposure)
+        return poses is not None and self._write(exposure, poses, *self._read_and_prepare(exposure, poses))
+
+    def _plan(self, exposure: Exposure) -> dict[str, CameraPose] | None:
+        """The exposure's camera poses, None if it is stored already (database reads: the ingesting thread)."""
+        return None if self._already_stored(exposure) else self._poses(exposure)
+
+    def _read_and_prepare(self, exposure: Exposure, poses: dict[str, CameraPose]) -> tuple[dict, dict | None]:
+        """(files {camera: (bytes, blob)}, features or None): no database access, so it may run on another
+        thread while the previous exposure is written."""
+        files = {name: read_image_file(path, self.source.rig.cameras[name].camera.size_px)
+                 for name, path in exposure.images.items()}
+        return files, (self._prepare_features(files, poses) if self.features else None)
+
+    def _write(self, exposure: Exposure, poses: dict[str, CameraPose], files: dict, prepared: dict | None) -> bool:
+        """Write the exposure's files, then its rows in one transaction; True if stored now."""
         records_by_camera = {}
         for name, (data, blob) in files.items():
             self.store.put_file(data, SUFFIXES[blob["media_type"]])
@@ -228,23 +238,50 @@ class Ingestor:
             raise SkipPair("unreadable_image", str(exc)) from exc
 
     def run(self, progress: bool = False) -> IngestReport:
+        """Store every exposure in order. The next exposure's files are read and its features computed (SIFT
+        and matching release the GIL) while this one is written, so that both cores stay busy; each exposure
+        is still written whole or not at all, in the source's order."""
         report = IngestReport(self.drive_id, self.source.name)
         started = now_iso()
         bar = tqdm(self.source.exposures, desc=f"ingest {self.source.name}", unit="pair", disable=not progress)
-        for exposure in bar:
-            try:
-                if self.store_exposure(exposure):
-                    report.stored += 1
-                else:
-                    report.already_stored += 1
-            except SkipPair as skip:
-                report.skipped.append({"frame": exposure.frame, "t_s": exposure.t_s, "reason_code": skip.code,
-                                       "reason": skip.reason})
-            except (DatabaseError, OSError) as exc:
-                raise StorageError(f"storing frame {exposure.frame} failed: {exc}") from exc
+        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="ingest-ahead") as ahead:
+            pending = None
+            for exposure in bar:
+                planned = self._submit(ahead, exposure)
+                if pending is not None:
+                    self._finish(pending, report)
+                pending = planned
+            if pending is not None:
+                self._finish(pending, report)
         with self.store.write() as tx:
             tx.insert_ingest_run(self.drive_id, started, report.stored, len(report.skipped), report.summary())
         return report
+
+    def _submit(self, ahead: ThreadPoolExecutor, exposure: Exposure) -> tuple:
+        """(exposure, its poses or None if stored already, the preparation's future, or the SkipPair)."""
+        try:
+            poses = self._plan(exposure)
+        except SkipPair as skip:
+            return exposure, None, None, skip
+        except (DatabaseError, OSError) as exc:
+            raise StorageError(f"storing frame {exposure.frame} failed: {exc}") from exc
+        future = ahead.submit(self._read_and_prepare, exposure, poses) if poses is not None else None
+        return exposure, poses, future, None
+
+    def _finish(self, planned: tuple, report: IngestReport) -> None:
+        exposure, poses, future, skip = planned
+        try:
+            if skip is not None:
+                raise skip
+            if poses is not None and self._write(exposure, poses, *future.result()):
+                report.stored += 1
+            else:
+                report.already_stored += 1
+        except SkipPair as skip:
+            report.skipped.append({"frame": exposure.frame, "t_s": exposure.t_s, "reason_code": skip.code,
+                                   "reason": skip.reason})
+        except (DatabaseError, OSError) as exc:
+            raise StorageError(f"storing frame {exposure.frame} failed: {exc}") from exc
 
 
 def ingest(store: Store, source: DriveSource, project: str = "default", gates: Gates | None = None,

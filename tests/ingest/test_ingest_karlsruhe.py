@@ -92,3 +92,23 @@ def test_full_40_pair_sequence_from_shared(tmp_path):
     _, _, chord = GEOD.inv(rows[0, 2], rows[0, 1], rows[39, 2], rows[39, 1])
     # SOURCE.md says "roughly the first 25 m"; the GNSS says ~47 m for frames 0-39, and so must we
     assert d == pytest.approx(chord, rel=1e-3)
+
+
+def test_each_pair_gets_its_own_features_when_the_next_is_prepared_ahead(karlsruhe_db):
+    """Ingest computes the next exposure's features while it writes this one: every stored image's keypoints
+    are SIFT of its own file (first, a middle and the last pair), and the pairs are stored in the source's order."""
+    import cv2
+
+    from mri3d.vision.features import MAX_FEATURES, MAX_SIDE_PX, extract
+
+    manifest = json.loads((FIXTURES / "karlsruhe" / "manifest.json").read_text())
+    with Store(karlsruhe_db) as store:
+        rows = [store.get_pair(i) for i in range(1, 11)]
+        assert [r["t_s"] for r in rows] == sorted(r["t_s"] for r in rows)
+        for pair_id in (1, 6, 10):
+            row, entry = rows[pair_id - 1], manifest["pairs"][pair_id - 1]
+            for side in ("left", "right"):
+                gray = cv2.imread(str(FIXTURES / "karlsruhe" / entry[side]), cv2.IMREAD_GRAYSCALE)
+                kp, desc = extract(gray, MAX_SIDE_PX, MAX_FEATURES)
+                stored_kp, stored_desc = store.get_features(row[f"{side}_image_id"])
+                assert np.array_equal(stored_kp, kp) and np.array_equal(stored_desc, desc), (pair_id, side)
