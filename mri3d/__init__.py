@@ -17,3 +17,12 @@ down this list only (``pyproject.toml``'s import-linter contracts hold it, see t
     adjustment/   least squares on numpy arrays (from adjustment/); imports nothing of mri3d
     db/           storage (from db/); imports nothing of mri3d
 """
+
+import os
+
+BLAS_THREADS_VARIABLE = "OPENBLAS_NUM_THREADS"
+"""One thread per BLAS call, unless the user set it: numpy's, scipy's and FAISS's OpenBLAS read this when they
+load (importing mri3d before numpy sets it for all three). mri3d parallelises across images, pairs and requests
+itself; OpenBLAS's threads on top of that, spinning between calls, cost about a quarter of an ingest's CPU and a
+third of a relocalisation's on 2 cores (``python bench/blas_threads.py``)."""
+os.environ.setdefault(BLAS_THREADS_VARIABLE, "1")
