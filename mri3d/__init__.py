@@ -19,10 +19,24 @@ down this list only (``pyproject.toml``'s import-linter contracts hold it, see t
 """
 
 import os
+import sys
 
 BLAS_THREADS_VARIABLE = "OPENBLAS_NUM_THREADS"
-"""One thread per BLAS call, unless the user set it: numpy's, scipy's and FAISS's OpenBLAS read this when they
-load (importing mri3d before numpy sets it for all three). mri3d parallelises across images, pairs and requests
-itself; OpenBLAS's threads on top of that, spinning between calls, cost about a quarter of an ingest's CPU and a
-third of a relocalisation's on 2 cores (``python bench/blas_threads.py``)."""
-os.environ.setdefault(BLAS_THREADS_VARIABLE, "1")
+"""One thread per BLAS call, unless the user set this variable: mri3d parallelises across images, pairs and
+requests itself, and OpenBLAS's own threads on top of that, spinning between calls, cost about a fifth of an
+ingest's CPU and of a relocalisation's on 2 cores (``python bench/blas_threads.py``). numpy's, scipy's and
+FAISS's OpenBLAS read the variable when they load; those loaded before mri3d (numpy imported first) are
+limited with threadpoolctl."""
+
+
+def _one_blas_thread() -> None:
+    if BLAS_THREADS_VARIABLE in os.environ:
+        return
+    os.environ[BLAS_THREADS_VARIABLE] = "1"
+    if "numpy" in sys.modules or "scipy" in sys.modules:
+        from threadpoolctl import threadpool_limits
+
+        threadpool_limits(limits=1, user_api="blas")
+
+
+_one_blas_thread()
