@@ -23,10 +23,12 @@ import sys
 
 BLAS_THREADS_VARIABLE = "OPENBLAS_NUM_THREADS"
 """One thread per BLAS call, unless the user set this variable: mri3d parallelises across images, pairs and
-requests itself, and OpenBLAS's own threads on top of that, spinning between calls, cost about a fifth of an
-ingest's CPU and of a relocalisation's on 2 cores (``python bench/blas_threads.py``). numpy's, scipy's and
-FAISS's OpenBLAS read the variable when they load; those loaded before mri3d (numpy imported first) are
-limited with threadpoolctl."""
+requests itself, and OpenBLAS's own threads on top of that, spinning between calls, cost CPU and time on a
+small machine: on 2 cores an ingest with features took 0.69 CPU-s a pair against 0.49, a relocalisation 0.31 s
+and 0.49 CPU-s against 0.24 s and 0.36 (``python bench/blas_threads.py``). numpy's and scipy's OpenBLAS
+read the variable when they load; those loaded before mri3d (numpy imported first) are limited with
+threadpoolctl. FAISS's own OpenBLAS follows OpenMP and is left as it is (one FAISS thread made no
+measurable difference)."""
 
 
 def _one_blas_thread() -> None:
