@@ -11,12 +11,16 @@ pair's vector can be computed when it is ingested; ``bench/train_vocabulary.py``
 (faiss k-means, fixed seed) on the bundled Karlsruhe and Middlebury images. Its name is
 stored with each vector, so vectors of another vocabulary are never mixed.
 
-``RetrievalIndex`` holds every stored vector in a FAISS ``IndexIDMap2(IndexFlatIP)``
-keyed by image id (exact search; 32 KB per image) and is cached per database until rows
-are added. It is also kept on disk beside the image files (``<images_dir>/retrieval/``,
-written whole to a temporary name and renamed): a new process (a restarted server, a
-command) reads it instead of decoding every vector from the database, adds the vectors
-stored since, and rewrites it (a relocalisation request only adds them in memory); it is
+``RetrievalIndex`` holds every stored vector in a FAISS ``IndexIDMap2(IndexScalarQuantizer)`` keyed by
+image id: each component as one byte, uniform over [-1, 1] (a unit vector's components cannot leave it, so
+nothing is fitted or clipped), 8 KB per image instead of 32; the search is exhaustive over the codes, and a
+score differs from the exact cosine by 0.002 rms (the quantisation's step 2/255 over sqrt(12), for a unit
+query; 0.007 at most on the bundled Karlsruhe images, tests/relocalize/test_saved_index.py);
+``python bench/retrieval_scale.py`` measures it against the exact float index at 100,000 distinct places.
+It is cached per database until rows are added. It is also kept on disk beside the image files
+(``<images_dir>/retrieval/``, written whole to a temporary name and renamed): a new process (a restarted
+server, a command) reads it instead of decoding every vector from the database, adds the vectors stored
+since, and rewrites it (a relocalisation request only adds them in memory); it is
 rebuilt from the database when a vector it holds is gone, when its ids or first and last
 vectors disagree with the database, or when it cannot be read. ``mri3d ingest`` and
 ``mri3d index`` bring it up to date when they finish.
@@ -71,12 +75,23 @@ def vlad(descriptors: np.ndarray, centres: np.ndarray | None = None) -> np.ndarr
     return (v / norm if norm > 0 else v).astype(np.float32)
 
 
+QUANTISER = "SQ8 uniform [-1, 1]"
+"""What the saved index's codes are (its description says so; a copy with other codes is rebuilt)."""
+
+
+def _codes(dim: int) -> faiss.IndexScalarQuantizer:
+    """An empty inner-product index of one byte per component, uniform over [-1, 1] (see the module docstring)."""
+    codes = faiss.IndexScalarQuantizer(int(dim), faiss.ScalarQuantizer.QT_8bit_uniform, faiss.METRIC_INNER_PRODUCT)
+    codes.train(np.array([[-1.0] * dim, [1.0] * dim], np.float32))    # the range: the unit vector's bound
+    return codes
+
+
 class RetrievalIndex:
-    """Exact inner-product search over the stored VLAD vectors, by image id."""
+    """Exhaustive inner-product search over the stored VLAD vectors' one-byte codes, by image id."""
 
     def __init__(self, image_ids: np.ndarray, vectors: np.ndarray):
         dim = vectors.shape[1] if len(vectors) else vocabulary().size
-        self.index = faiss.IndexIDMap2(faiss.IndexFlatIP(dim))
+        self.index = faiss.IndexIDMap2(_codes(dim))
         self.add(image_ids, vectors)
 
     @classmethod
@@ -114,7 +129,13 @@ class RetrievalIndex:
         return [(int(i), float(s)) for i, s in zip(ids[0], scores[0]) if i >= 0]
 
     def memory_bytes(self) -> int:
-        return int(self.size * self.index.d * 4 + self.size * 8)
+        """Bytes of the codes and the ids."""
+        return int(self.size * faiss.downcast_index(self.index.index).code_size + self.size * 8)
+
+    def as_stored(self, vectors: np.ndarray) -> np.ndarray:
+        """(n, d) float32: ``vectors`` as this index holds them (encoded and decoded), what ``reconstruct`` gives."""
+        codes = faiss.downcast_index(self.index.index)
+        return codes.sa_decode(codes.sa_encode(np.ascontiguousarray(vectors, np.float32)))
 
 
 _cache: dict[str, tuple[tuple, RetrievalIndex]] = {}
@@ -177,18 +198,21 @@ def _read_saved(store, ids: np.ndarray) -> RetrievalIndex | None:
         return None
     try:
         saved_ids = faiss.vector_to_array(mapped.id_map)
-        if (meta.get("vocabulary") != VOCABULARY_NAME or meta.get("ids_sha256") != _digest(saved_ids)
-                or not np.isin(saved_ids, ids).all() or not isinstance(mapped, faiss.IndexIDMap2)):
+        if (meta.get("vocabulary") != VOCABULARY_NAME or meta.get("codes") != QUANTISER
+                or meta.get("ids_sha256") != _digest(saved_ids) or not np.isin(saved_ids, ids).all()
+                or not isinstance(mapped, faiss.IndexIDMap2)):
             return None
+        index = RetrievalIndex.of(mapped)
         if len(saved_ids):
             probe = np.unique(saved_ids[[0, -1]])
             stored_ids, stored = store.retrieval_vectors(VOCABULARY_NAME, probe)
             if stored.shape[1] != mapped.d or not all(
-                    np.array_equal(mapped.reconstruct(int(i)), v) for i, v in zip(stored_ids, stored)):
+                    np.array_equal(mapped.reconstruct(int(i)), v)
+                    for i, v in zip(stored_ids, index.as_stored(stored))):
                 return None
     except (RuntimeError, AttributeError, IndexError):
         return None
-    return RetrievalIndex.of(mapped)
+    return index
 
 
 def _write_saved(store, index: RetrievalIndex) -> None:
@@ -202,8 +226,9 @@ def _write_saved(store, index: RetrievalIndex) -> None:
         index_path.parent.mkdir(parents=True, exist_ok=True)
         faiss.write_index(index.index, str(index_tmp))
         os.replace(index_tmp, index_path)
-        meta_tmp.write_text(json.dumps({"vocabulary": VOCABULARY_NAME, "database": str(store.location),
-                                        "images": int(len(ids)), "ids_sha256": _digest(ids)}) + "\n")
+        meta_tmp.write_text(json.dumps({"vocabulary": VOCABULARY_NAME, "codes": QUANTISER,
+                                        "database": str(store.location), "images": int(len(ids)),
+                                        "ids_sha256": _digest(ids)}) + "\n")
         os.replace(meta_tmp, meta_path)
     except (OSError, RuntimeError):
         for leftover in (index_tmp, meta_tmp):

@@ -89,7 +89,8 @@ def test_vectors_stored_since_are_added_not_rebuilt(store, tmp_path, monkeypatch
     assert json.loads(saved_paths(store)[1].read_text())["images"] == 20   # and the saved copy updated
 
 
-@pytest.mark.parametrize("damage", ["truncated file", "vector removed", "vector changed", "other vocabulary"])
+@pytest.mark.parametrize("damage", ["truncated file", "vector removed", "vector changed", "other vocabulary",
+                                    "exact float copy of an older version"])
 def test_a_saved_index_that_disagrees_with_the_database_is_rebuilt(store, monkeypatch, damage):
     _restart()
     index_for(store)
@@ -104,9 +105,19 @@ def test_a_saved_index_that_disagrees_with_the_database_is_rebuilt(store, monkey
         _, vectors = store.retrieval_vectors(VOCABULARY_NAME, [int(ids[-1])])
         with store.write() as tx:
             tx.put_vector(int(ids[-1]), VOCABULARY_NAME, -vectors[0])
-    else:
+    elif damage == "other vocabulary":
         meta = json.loads(meta_path.read_text())
         meta_path.write_text(json.dumps({**meta, "vocabulary": "another"}))
+    else:   # what mri3d wrote before the one-byte codes: the same ids, float32 vectors, no "codes" in its description
+        import faiss
+
+        ids, vectors = store.retrieval_vectors(VOCABULARY_NAME)
+        flat = faiss.IndexIDMap2(faiss.IndexFlatIP(vectors.shape[1]))
+        flat.add_with_ids(vectors, ids.astype("int64"))
+        faiss.write_index(flat, str(index_path))
+        meta = json.loads(meta_path.read_text())
+        meta.pop("codes")
+        meta_path.write_text(json.dumps(meta))
     _restart()
     calls = _counting(monkeypatch, store)
     rebuilt = index_for(store)
@@ -150,3 +161,25 @@ def test_a_request_adds_new_vectors_in_memory_and_leaves_the_saved_copy_to_inges
     assert (index_path.read_bytes(), meta_path.read_text()) == before
     _restart()
     assert index_for(store).size == 20 and json.loads(meta_path.read_text())["images"] == 20
+
+
+def test_the_one_byte_codes_keep_the_cosines_and_the_ranking(store):
+    """The index holds each component in one byte (uniform over [-1, 1]): 8 KB + the id per image, and its scores
+    are the exact cosines (numpy, float64) within 0.01, about 4 times the quantisation noise's standard deviation
+    (step 2/255 over sqrt(12)); where two exact scores differ by more than 0.02, the order is the exact one."""
+    import numpy as np
+
+    ids, vectors = store.retrieval_vectors(VOCABULARY_NAME)
+    index = RetrievalIndex(ids, vectors)
+    assert index.memory_bytes() == len(ids) * (vectors.shape[1] + 8)
+    exact = vectors.astype(np.float64) @ vectors.astype(np.float64).T
+    worst = 0.0
+    for row, v in enumerate(vectors):
+        found = index.search(v, len(ids))
+        assert sorted(i for i, _ in found) == sorted(ids.tolist())
+        truth = {int(i): exact[row, k] for k, i in enumerate(ids)}
+        worst = max(worst, max(abs(score - truth[i]) for i, score in found))
+        order = [truth[i] for i, _ in found]
+        assert all(a > b - 0.02 for a, b in zip(order, order[1:]))
+    assert worst < 0.01
+    print(f"largest |one-byte score - exact cosine| over {len(ids)} x {len(ids)} Karlsruhe pairs: {worst:.4f}")
