@@ -37,7 +37,7 @@ test-slow: $(BIN)/mri3d
 # from a fresh clone: a section that needs ../shared/data or pycolmap says so and is skipped; a script that
 # fails does not stop the others, and the target fails at the end naming it. Options per script, e.g.
 #   make bench RELOCALIZE_ARGS="--sizes 10,100,1000" INGEST_ARGS="--pairs 20 --repeat 1"
-BENCH_SCRIPTS ?= cli_startup ingest measure load ecosystem terrain condense relocalize retrieval_index relocalize_eval relocalize_far calibrate_matcher tie_points adjust adjust_karlsruhe
+BENCH_SCRIPTS ?= cli_startup ingest blas_threads measure load ecosystem terrain condense relocalize retrieval_index retrieval_scale relocalize_eval relocalize_far calibrate_matcher tie_points adjust adjust_karlsruhe
 
 bench: $(BIN)/mri3d
 	@echo "bench: installing the bench extra (pycolmap)"
