@@ -20,7 +20,11 @@ query; 0.007 at most on the bundled Karlsruhe images, tests/relocalize/test_save
 It is cached per database until rows are added. It is also kept on disk beside the image files
 (``<images_dir>/retrieval/``, written whole to a temporary name and renamed): a new process (a restarted
 server, a command) reads it instead of decoding every vector from the database, adds the vectors stored
-since, and rewrites it (a relocalisation request only adds them in memory); it is
+since, and rewrites it (a relocalisation request only adds them in memory). The saved codes are mapped
+into memory, not copied (``faiss.IO_FLAG_MMAP_IFC``): 0.07 s instead of 0.9 s for the 820 MB of 100,000
+images, and the workers of a server share one copy in the page cache; a mapped index is copied into the
+process's own memory only when vectors are added to it. ``MRI3D_INDEX_MMAP=0`` reads it whole instead (an
+image folder on NFS, where a file replaced on another machine can vanish from under a mapping). It is
 rebuilt from the database when a vector it holds is gone, when its ids or first and last
 vectors disagree with the database, or when it cannot be read. ``mri3d ingest`` and
 ``mri3d index`` bring it up to date when they finish.
@@ -86,19 +90,31 @@ def _codes(dim: int) -> faiss.IndexScalarQuantizer:
     return codes
 
 
+MAP_VARIABLE = "MRI3D_INDEX_MMAP"
+"""Set to 0 to read the saved index whole instead of mapping it (see the module docstring)."""
+
+
+def maps_saved_copies() -> bool:
+    """Whether saved indexes are mapped into memory (``MRI3D_INDEX_MMAP``, default 1)."""
+    return os.environ.get(MAP_VARIABLE, "1").strip() not in ("0", "false", "no", "off")
+
+
 class RetrievalIndex:
     """Exhaustive inner-product search over the stored VLAD vectors' one-byte codes, by image id."""
 
     def __init__(self, image_ids: np.ndarray, vectors: np.ndarray):
         dim = vectors.shape[1] if len(vectors) else vocabulary().size
         self.index = faiss.IndexIDMap2(_codes(dim))
+        self.mapped = False
         self.add(image_ids, vectors)
 
     @classmethod
-    def of(cls, mapped: faiss.IndexIDMap2) -> RetrievalIndex:
-        """The index around an existing FAISS ``IndexIDMap2`` (one read from disk)."""
+    def of(cls, read: faiss.IndexIDMap2, mapped: bool = False) -> RetrievalIndex:
+        """The index around an existing FAISS ``IndexIDMap2`` (one read from disk); ``mapped``: its codes are
+        a read-only mapping of the file (copied into memory before anything is added)."""
         index = cls.__new__(cls)
-        index.index = mapped
+        index.index = read
+        index.mapped = bool(mapped)
         return index
 
     @property
@@ -112,6 +128,8 @@ class RetrievalIndex:
 
     def add(self, image_ids: np.ndarray, vectors: np.ndarray) -> None:
         if len(image_ids):
+            if self.mapped:  # a mapping cannot grow: this process's own copy first
+                self.index, self.mapped = _own_copy(self.index), False
             self.index.add_with_ids(np.ascontiguousarray(vectors, np.float32), np.asarray(image_ids, np.int64))
 
     def search(self, vector: np.ndarray, k: int, allowed_ids=None) -> list[tuple[int, float]]:
@@ -136,6 +154,19 @@ class RetrievalIndex:
         """(n, d) float32: ``vectors`` as this index holds them (encoded and decoded), what ``reconstruct`` gives."""
         codes = faiss.downcast_index(self.index.index)
         return codes.sa_decode(codes.sa_encode(np.ascontiguousarray(vectors, np.float32)))
+
+
+def _own_copy(read: faiss.IndexIDMap2) -> faiss.IndexIDMap2:
+    """The same codes and ids in this process's memory (``faiss.clone_index`` keeps a mapping's views, and
+    serialising 820 MB takes 5 s; this takes 1 s at 100,000 images)."""
+    codes = faiss.downcast_index(read.index)
+    copy = faiss.IndexIDMap2(_codes(read.d))
+    faiss.downcast_index(copy.index).add_sa_codes(
+        faiss.vector_to_array(codes.codes).reshape(int(read.ntotal), int(codes.code_size)))
+    faiss.copy_array_to_vector(faiss.vector_to_array(read.id_map), copy.id_map)
+    copy.ntotal = read.ntotal
+    copy.construct_rev_map()
+    return copy
 
 
 _cache: dict[str, tuple[tuple, RetrievalIndex]] = {}
@@ -193,21 +224,22 @@ def _read_saved(store, ids: np.ndarray) -> RetrievalIndex | None:
     index_path, meta_path = saved_paths(store)
     try:
         meta = json.loads(meta_path.read_text())
-        mapped = faiss.read_index(str(index_path))  # the subclass written (this wrapper owns the index)
+        mapping = maps_saved_copies()
+        read = faiss.read_index(str(index_path), faiss.IO_FLAG_MMAP_IFC if mapping else 0)  # the subclass written
     except (OSError, ValueError, RuntimeError):
         return None
     try:
-        saved_ids = faiss.vector_to_array(mapped.id_map)
+        saved_ids = faiss.vector_to_array(read.id_map)
         if (meta.get("vocabulary") != VOCABULARY_NAME or meta.get("codes") != QUANTISER
                 or meta.get("ids_sha256") != _digest(saved_ids) or not np.isin(saved_ids, ids).all()
-                or not isinstance(mapped, faiss.IndexIDMap2)):
+                or not isinstance(read, faiss.IndexIDMap2)):
             return None
-        index = RetrievalIndex.of(mapped)
+        index = RetrievalIndex.of(read, mapped=mapping)
         if len(saved_ids):
             probe = np.unique(saved_ids[[0, -1]])
             stored_ids, stored = store.retrieval_vectors(VOCABULARY_NAME, probe)
-            if stored.shape[1] != mapped.d or not all(
-                    np.array_equal(mapped.reconstruct(int(i)), v)
+            if stored.shape[1] != read.d or not all(
+                    np.array_equal(read.reconstruct(int(i)), v)
                     for i, v in zip(stored_ids, index.as_stored(stored))):
                 return None
     except (RuntimeError, AttributeError, IndexError):

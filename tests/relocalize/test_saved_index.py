@@ -183,3 +183,32 @@ def test_the_one_byte_codes_keep_the_cosines_and_the_ranking(store):
         assert all(a > b - 0.02 for a, b in zip(order, order[1:]))
     assert worst < 0.01
     print(f"largest |one-byte score - exact cosine| over {len(ids)} x {len(ids)} Karlsruhe pairs: {worst:.4f}")
+
+
+def test_a_restart_maps_the_saved_codes_and_copies_them_only_to_add(store, tmp_path):
+    """The saved copy is mapped into memory, not read (``MRI3D_INDEX_MMAP``, default on): the index a new process
+    gets is the mapping, answers as the built one does, and when vectors stored since are added to it, it becomes
+    this process's own copy holding the old and the new ones, again answering as a fresh build does."""
+    _restart()
+    built = index_for(store)
+    _restart()
+    loaded = index_for(store)
+    assert loaded.mapped
+    _same_answers(loaded, built, store)
+    ids_before = loaded.ids()
+    ingest(store, load_manifest(_manifest(tmp_path, 10)))
+    new_ids = store.retrieval_ids(VOCABULARY_NAME)
+    added = sorted(set(new_ids.tolist()) - set(ids_before.tolist()))
+    loaded.add(*store.retrieval_vectors(VOCABULARY_NAME, added))
+    assert not loaded.mapped and loaded.size == 20
+    _same_answers(loaded, RetrievalIndex(*store.retrieval_vectors(VOCABULARY_NAME)), store)
+
+
+def test_mapping_can_be_turned_off(store, monkeypatch):
+    _restart()
+    built = index_for(store)
+    monkeypatch.setenv(retrieval.MAP_VARIABLE, "0")
+    _restart()
+    loaded = index_for(store)
+    assert not loaded.mapped
+    _same_answers(loaded, built, store)
