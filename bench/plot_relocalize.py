@@ -37,7 +37,8 @@ def main() -> None:
         if s.get("seconds_median"):
             ax.axhline(s["seconds_median"], color="k", lw=0.8, ls=style,
                        label=f"{run['config']['label']} (7 true-place views only)")
-    ax.axhline(0.4, color="r", lw=0.6, ls="-.", label="target p50 at 1,000 (0.4 s)")
+    ax.axhline(0.3, color="r", lw=0.6, ls="-.", label="target p50 at 1,000 (0.3 s wall, issue 16)")
+    ax.axhline(0.4, color="m", lw=0.6, ls=":", label="target CPU at 1,000 (0.4 CPU-s, issue 16)")
     ax.set_xlabel("stored images")
     ax.set_ylabel("seconds per 1280x960 photo (2 cores)")
     ax.set_title("Relocalisation latency against the database size")
