@@ -9,7 +9,7 @@ trusted is skipped with its reason and the rest goes on.
 from __future__ import annotations
 
 import hashlib
-from collections import Counter
+from collections import Counter, deque
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,6 +25,9 @@ from mri3d.pose.camera import Rig
 from mri3d.pose.georeference import CameraPose, camera_pose
 from mri3d.pose.trajectory import Gates, Samples, Trajectory
 from mri3d.relocalize import index
+
+PREPARED_AHEAD = 2
+"""Exposures whose files are read and features computed at once while the oldest is written."""
 
 MEDIA_TYPES = {".png": "image/png", ".jpg": "image/jpeg", ".jpeg": "image/jpeg", ".tif": "image/tiff",
                ".tiff": "image/tiff"}
@@ -238,21 +241,21 @@ class Ingestor:
             raise SkipPair("unreadable_image", str(exc)) from exc
 
     def run(self, progress: bool = False) -> IngestReport:
-        """Store every exposure in order. The next exposure's files are read and its features computed (SIFT
-        and matching release the GIL) while this one is written, so that both cores stay busy; each exposure
-        is still written whole or not at all, in the source's order."""
+        """Store every exposure in order. The next ``PREPARED_AHEAD`` exposures' files are read and their
+        features computed at once (SIFT and matching release the GIL) while this one is written, so that both
+        cores stay busy through each preparation's serial parts; each exposure is still written whole or not at
+        all, in the source's order."""
         report = IngestReport(self.drive_id, self.source.name)
         started = now_iso()
         bar = tqdm(self.source.exposures, desc=f"ingest {self.source.name}", unit="pair", disable=not progress)
-        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="ingest-ahead") as ahead:
-            pending = None
+        with ThreadPoolExecutor(max_workers=PREPARED_AHEAD, thread_name_prefix="ingest-ahead") as ahead:
+            pending: deque = deque()
             for exposure in bar:
-                planned = self._submit(ahead, exposure)
-                if pending is not None:
-                    self._finish(pending, report)
-                pending = planned
-            if pending is not None:
-                self._finish(pending, report)
+                pending.append(self._submit(ahead, exposure))
+                if len(pending) > PREPARED_AHEAD:
+                    self._finish(pending.popleft(), report)
+            while pending:
+                self._finish(pending.popleft(), report)
         with self.store.write() as tx:
             tx.insert_ingest_run(self.drive_id, started, report.stored, len(report.skipped), report.summary())
         return report

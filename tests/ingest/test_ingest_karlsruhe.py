@@ -95,7 +95,7 @@ def test_full_40_pair_sequence_from_shared(tmp_path):
 
 
 def test_each_pair_gets_its_own_features_when_the_next_is_prepared_ahead(karlsruhe_db):
-    """Ingest computes the next exposure's features while it writes this one: every stored image's keypoints
+    """Ingest computes the next exposures' features (two at once) while it writes this one: every stored image's keypoints
     are SIFT of its own file (first, a middle and the last pair), and the pairs are stored in the source's order."""
     import cv2
 
