@@ -95,8 +95,9 @@ def test_full_40_pair_sequence_from_shared(tmp_path):
 
 
 def test_each_pair_gets_its_own_features_when_the_next_is_prepared_ahead(karlsruhe_db):
-    """Ingest computes the next exposures' features (two at once) while it writes this one: every stored image's keypoints
-    are SIFT of its own file (first, a middle and the last pair), and the pairs are stored in the source's order."""
+    """Ingest computes the next exposures' features (two at once) while it writes this one: every stored image's
+    keypoints are SIFT of its own file (first, a middle and the last pair), and the pairs are stored in the source's
+    order."""
     import cv2
 
     from mri3d.vision.features import MAX_FEATURES, MAX_SIDE_PX, extract
