@@ -157,7 +157,8 @@ class Ingestor:
                 rig_id = tx.camera_rig_id(next(iter(camera_ids.values())))
                 drive_id, created = tx.ensure_drive(
                     project["id"], rig_id, src.name, source_kind=src.kind, source_path=src.source_path,
-                    time_scale=src.time_scale, time_origin_s=src.time_origin_s, height_datum=src.height_datum, attitude_source=src.attitude_source)
+                    time_scale=src.time_scale, time_origin_s=src.time_origin_s, height_datum=src.height_datum,
+                    attitude_source=src.attitude_source)
                 if created and src.samples is not None:
                     tx.insert_samples(drive_id, _sample_rows(src.samples))
         except ConflictError as exc:
