@@ -183,18 +183,9 @@ def replicate(db, store: Store, pool: list[int], count: int, batch: int = 2000) 
         with db.conn:
             for c in range(start, min(count, start + batch)):
                 img, pose, lm = rows[src[c]]
-                new, pid = next_image + c, next_pose + c
-                T = np.array(json.loads(pose["T_enu_from_cam"]))
-                T[:3, 3] += offsets[c]
-                lat, lon, h = geo[c]
-                db.execute("INSERT INTO image (id, drive_id, camera_id, blob_sha256, t_s, source_time, source_path, "
-                           "pose_id, lat_deg, lon_deg, h_m) VALUES (?,?,?,?,?,?,?,?,?,?,?)",
-                           [new, img["drive_id"], img["camera_id"], img["blob_sha256"], 1e6 + new, img["source_time"],
-                            f"replica of image {img['id']}", pid, lat, lon, h])
-                db.execute("INSERT INTO pose (id, image_id, source, T_enu_from_cam, covariance, created_at, note) "
-                           "VALUES (?,?,?,?,?,?,?)", [pid, new, pose["source"], json.dumps(T.tolist()),
-                                                      pose["covariance"], pose["created_at"], "bench replica"])
-                db.execute("INSERT INTO image_rtree VALUES (?, ?, ?, ?, ?)", [new, lat, lat, lon, lon])
+                new = next_image + c
+                insert_moved_image(db, img, pose, new, next_pose + c, offsets[c], geo[c], 1e6 + new,
+                                   f"replica of image {img['id']}", "bench replica")
                 db.execute("INSERT INTO feature SELECT ?, count, keypoints, descriptors, max_side_px FROM feature "
                            "WHERE image_id = ?", [new, img["id"]])
                 db.execute("INSERT INTO retrieval SELECT ?, vocabulary, dim, vector FROM retrieval WHERE image_id = ?",
@@ -203,6 +194,23 @@ def replicate(db, store: Store, pool: list[int], count: int, batch: int = 2000) 
                     xyz = np.frombuffer(lm["xyz_enu"], "<f8").reshape(-1, 3) + offsets[c]
                     db.execute("INSERT INTO landmark VALUES (?,?,?,?,?)", [new, lm["count"], lm["keypoint_index"],
                                                                            xyz.astype("<f8").tobytes(), lm["covariance"]])
+
+
+def insert_moved_image(db, img: dict, pose: dict, image_id: int, pose_id: int, offset_enu, geo, t_s: float,
+                       source_path: str, note: str) -> None:
+    """A copy of the image row ``img`` as ``image_id``, with a copy of its pose row ``pose`` as ``pose_id`` moved
+    by ``offset_enu`` (m; ``geo`` its new lat, lon, h) and its R*Tree entry; no features, landmarks or vector."""
+    T = np.array(json.loads(pose["T_enu_from_cam"]))
+    T[:3, 3] += offset_enu
+    lat, lon, h = geo
+    db.execute("INSERT INTO image (id, drive_id, camera_id, blob_sha256, t_s, source_time, source_path, "
+               "pose_id, lat_deg, lon_deg, h_m) VALUES (?,?,?,?,?,?,?,?,?,?,?)",
+               [image_id, img["drive_id"], img["camera_id"], img["blob_sha256"], t_s, img["source_time"],
+                source_path, pose_id, lat, lon, h])
+    db.execute("INSERT INTO pose (id, image_id, source, T_enu_from_cam, covariance, created_at, note) "
+               "VALUES (?,?,?,?,?,?,?)", [pose_id, image_id, pose["source"], json.dumps(T.tolist()),
+                                          pose["covariance"], pose["created_at"], note])
+    db.execute("INSERT INTO image_rtree VALUES (?, ?, ?, ?, ?)", [image_id, lat, lat, lon, lon])
 
 
 def nees(e, C) -> float:

@@ -131,7 +131,7 @@ def distinct_places(chunks: np.ndarray, n: int, rng: np.random.Generator, batch:
 
 def add_places(db_path: Path, store, vectors: np.ndarray, pool: list[int]) -> None:
     """Store the places as image rows (a pool image's camera and pose, moved 5-30 km) with their vectors."""
-    from relocalize import _one, _raw
+    from relocalize import _one, _raw, insert_moved_image
 
     from mri3d.catalog import project_frame
     from mri3d.relocalize.retrieval import VOCABULARY_NAME
@@ -153,18 +153,9 @@ def add_places(db_path: Path, store, vectors: np.ndarray, pool: list[int]) -> No
         with db.conn:
             for c in range(start, min(count, start + 5000)):
                 img, pose = rows[src[c]]
-                new, pid = next_image + c, next_pose + c
-                T = np.array(json.loads(pose["T_enu_from_cam"]))
-                T[:3, 3] += offsets[c]
-                lat, lon, h = geo[c]
-                db.execute("INSERT INTO image (id, drive_id, camera_id, blob_sha256, t_s, source_time, source_path, "
-                           "pose_id, lat_deg, lon_deg, h_m) VALUES (?,?,?,?,?,?,?,?,?,?,?)",
-                           [new, img["drive_id"], img["camera_id"], img["blob_sha256"], 2e6 + new, img["source_time"],
-                            f"distinct place {c}", pid, lat, lon, h])
-                db.execute("INSERT INTO pose (id, image_id, source, T_enu_from_cam, covariance, created_at, note) "
-                           "VALUES (?,?,?,?,?,?,?)", [pid, new, pose["source"], json.dumps(T.tolist()),
-                                                      pose["covariance"], pose["created_at"], "bench place"])
-                db.execute("INSERT INTO image_rtree VALUES (?, ?, ?, ?, ?)", [new, lat, lat, lon, lon])
+                new = next_image + c
+                insert_moved_image(db, img, pose, new, next_pose + c, offsets[c], geo[c], 2e6 + new,
+                                   f"distinct place {c}", "bench place")
                 db.execute("INSERT INTO retrieval (image_id, vocabulary, dim, vector) VALUES (?,?,?,?)",
                            [new, VOCABULARY_NAME, vectors.shape[1], vectors[c].astype("<f4").tobytes()])
     db.execute("PRAGMA wal_checkpoint(TRUNCATE)")
