@@ -240,7 +240,7 @@ class VoxelGrid:
         idx -= lo[:, None]
         linear = ((idx[0] * extent[1] + idx[1]) * extent[2] + idx[2]).astype(np.int64)
         count = np.bincount(linear, minlength=cells)
-        occupied = np.flatnonzero(count)                                # ascending: ascending keys too
+        occupied = np.flatnonzero(count > 0)    # ascending: ascending keys too (on bools: 7x faster than on ints)
         m = len(occupied)
         compact = np.empty(cells, dtype=np.int32 if m < 2 ** 31 else np.int64)
         compact[occupied] = np.arange(m)
@@ -248,10 +248,11 @@ class VoxelGrid:
         voxel = np.stack(np.unravel_index(occupied, tuple(int(e) for e in extent))) + lo[:, None]
         sums = np.empty((7, m), dtype=np.int64)
         sums[0] = count[occupied]
-        for j in range(3):  # float64 bincount of integers whose sums stay < 2**53: exact; then the edges back
-            sums[1 + j] = np.bincount(slot, weights=residual[j], minlength=m)
+        most = int(sums[0].max())
+        _residual_sums(slot, residual, m, most * self.voxel_q, sums[1:4])
+        for j in range(3):  # then each voxel's edge back: whole micrometres from the origin
             sums[1 + j] += sums[0] * (voxel[j] * self.voxel_q)
-        _colour_sums(slot, c, m, int(sums[0].max()), sums[4:7])
+        _colour_sums(slot, c, m, most, sums[4:7])
         return _pack(voxel.T), sums
 
     def __len__(self) -> int:
@@ -266,12 +267,41 @@ class VoxelGrid:
         return pos, rgb, count.copy()
 
 
+def _residual_sums(slot: np.ndarray, residual: np.ndarray, m: int, bound: int, out: np.ndarray) -> None:
+    """Per-slot sums of the (3, n) whole-micrometre residuals (each in [0, voxel_q)) into ``out`` (3, m) int64.
+
+    float64 bincounts of whole numbers whose sums stay below 2**53 are exact. East and north share one when
+    every sum is below 2**26 (``bound``: the largest count of a slot times voxel_q, 671 points of a 10 cm voxel):
+    east + north * 2**26 then stays below 2**52 and splits back.
+    """
+    if bound < (1 << 26):
+        both = residual[1] * float(1 << 26)
+        both += residual[0]
+        packed = np.bincount(slot, weights=both, minlength=m).astype(np.int64)
+        out[0], out[1] = packed & ((1 << 26) - 1), packed >> 26
+    else:
+        out[0] = np.bincount(slot, weights=residual[0], minlength=m)
+        out[1] = np.bincount(slot, weights=residual[1], minlength=m)
+    out[2] = np.bincount(slot, weights=residual[2], minlength=m)
+
+
 def _colour_sums(slot: np.ndarray, c: np.ndarray, m: int, most: int, out: np.ndarray) -> None:
     """Per-slot sums of the uint8 colours ``c`` (n, 3) into ``out`` (3, m) int64.
 
-    Red and green share one float64 bincount when every sum fits in 26 bits (``most``, the largest count of
-    a slot, at most 2**26 / 256 points): red + green * 2**26 then stays below 2**52, exact, and splits back.
+    All three share one float64 bincount when every sum fits in 17 bits (``most``, the largest count of a slot,
+    below 2**17 / 256 = 512 points): red + green * 2**17 + blue * 2**34 stays below 2**51, exact, and splits
+    back. Up to 2**26 / 256 points red and green share one (26 bits each), blue has its own.
     """
+    if most < (1 << 17) // 256:
+        every = c[:, 2].astype(np.float64)
+        every *= float(1 << 17)
+        every += c[:, 1]
+        every *= float(1 << 17)
+        every += c[:, 0]
+        packed = np.bincount(slot, weights=every, minlength=m).astype(np.int64)
+        low = (1 << 17) - 1
+        out[0], out[1], out[2] = packed & low, (packed >> 17) & low, packed >> 34
+        return
     if most < (1 << 26) // 256:
         both = c[:, 0] + c[:, 1] * float(1 << 26)
         packed = np.bincount(slot, weights=both, minlength=m).astype(np.int64)
@@ -416,7 +446,8 @@ def write_geotiff(path, grid: ElevationGrid, frame, crs: str | None = None, stat
         # the ENU raster's outline, densely sampled, into the target CRS
         t = np.linspace(0.0, 1.0, 33)
         e = np.r_[west + t * cols * cell, np.full(33, west + cols * cell), west + t * cols * cell, np.full(33, west)]
-        n = np.r_[np.full(33, north), north - t * rows * cell, np.full(33, north - rows * cell), north - t * rows * cell]
+        n = np.r_[np.full(33, north), north - t * rows * cell, np.full(33, north - rows * cell),
+                  north - t * rows * cell]
         geo = frame.geodetic_from_enu(np.column_stack([e, n, np.zeros_like(e)]))
         xy = crs_from_geodetic(crs, geo[:, 0], geo[:, 1], geo[:, 2])
         x0, x1 = np.floor(xy[:, 0].min() / cell) * cell, np.ceil(xy[:, 0].max() / cell) * cell

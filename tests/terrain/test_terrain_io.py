@@ -308,19 +308,23 @@ def test_voxel_grid_counting_and_sorting_paths_agree_bit_for_bit(monkeypatch):
     np.testing.assert_array_equal(pos, (1.5, -2.0, 0.7) + sums / counts[:, None] * 1e-6)
 
 
-def test_voxel_colours_exact_when_one_voxel_holds_very_many_points():
-    """Past 2**18 points in one voxel red and green are no longer summed together (their sum would need more
-    than 26 bits each): both ways the mean colour is the integer mean, rounded half up."""
+def test_voxel_sums_exact_however_many_points_one_voxel_holds():
+    """The sums share float64 bincounts while they fit: the three colours below 512 points in a voxel (17 bits
+    each), red and green below 2**18 (26 bits each), east and north residuals below 671 points of a 10 cm voxel
+    (26 bits). 300, 1000 and 300,000 points in one voxel take each way; every way the mean colour is the integer
+    mean rounded half up and the mean position the integer mean of the micrometre positions."""
     rng = np.random.default_rng(4)
-    for n in (1000, 300_000):
-        p = rng.uniform(0.0, 0.09, (n, 3))
+    for n in (300, 1000, 300_000):
+        p = rng.uniform(0.0, 0.099, (n, 3))
         c = rng.integers(0, 256, (n, 3), dtype=np.uint8)
         g = VoxelGrid(0.1)
         g.add(p, c)
-        _, rgb, count = g.points()
+        pos, rgb, count = g.points()
         sums = c.astype(np.int64).sum(axis=0)
         assert count.tolist() == [n]
         assert rgb[0].tolist() == ((2 * sums + n) // (2 * n)).tolist()
+        q = np.rint(p / 1e-6).astype(np.int64).sum(axis=0)
+        np.testing.assert_array_equal(pos[0], q / n * 1e-6)
 
 
 def test_voxel_grid_refuses_a_bad_point_in_a_late_chunk_and_keeps_what_it_had(monkeypatch):
