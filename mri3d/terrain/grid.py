@@ -95,6 +95,19 @@ DENSE_CELLS_PER_POINT = 16
 a sparser one by sorting its keys."""
 
 
+def _run_sums(values: np.ndarray, starts: np.ndarray) -> np.ndarray:
+    """int64 sums of the runs of ``values`` (int64) that begin at ``starts`` (ascending, from 0), as
+    ``np.add.reduceat`` gives them: differences of the running sum, exact because int64 arithmetic wraps modulo
+    2**64 and each run's own sum fits in int64 (twice as fast as reduceat when most runs are one or two long)."""
+    running = np.cumsum(values)
+    ends = np.empty_like(starts)
+    ends[:-1] = starts[1:] - 1
+    ends[-1] = len(values) - 1
+    out = running[ends]
+    out[1:] -= running[ends[:-1]]
+    return out
+
+
 def _sorted_groups(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(stable sort order, unique keys ascending, start of each key's run in the sorted order) of ``keys``."""
     order = np.argsort(keys, kind="stable")
@@ -134,7 +147,7 @@ class _SparseSums:
         n, e = self._n_sum, self._n_ext
         for j in range(n):   # one contiguous row at a time: gathers and reductions stay in cache-friendly order
             row = np.concatenate([self._columns[j], *(h[1][j] for h in self._held)])
-            merged[j] = np.add.reduceat(np.take(row, order), starts) if len(starts) else row   # int64: exact
+            merged[j] = _run_sums(np.take(row, order), starts) if len(starts) else row   # int64: exact
         for j in range(e):
             for k, reduce in ((n + j, np.minimum), (n + e + j, np.maximum)):
                 row = np.concatenate([self._columns[k].view(np.float64), *(h[2][j] for h in self._held)])
@@ -234,8 +247,8 @@ class VoxelGrid:
             sums = np.empty((7, len(starts)), dtype=np.int64)
             sums[0] = np.diff(np.r_[starts, n])
             for j in range(3):
-                sums[1 + j] = np.add.reduceat(np.take(q[j].astype(np.int64), order), starts)
-                sums[4 + j] = np.add.reduceat(np.take(c[:, j].astype(np.int64), order), starts)
+                sums[1 + j] = _run_sums(np.take(q[j].astype(np.int64), order), starts)
+                sums[4 + j] = _run_sums(np.take(c[:, j].astype(np.int64), order), starts)
             return keys, sums
         idx -= lo[:, None]
         linear = ((idx[0] * extent[1] + idx[1]) * extent[2] + idx[2]).astype(np.int64)

@@ -340,3 +340,18 @@ def test_voxel_grid_refuses_a_bad_point_in_a_late_chunk_and_keeps_what_it_had(mo
             g.add(p, np.zeros((450, 3), np.uint8))
     _, _, count = g.points()
     assert count.tolist() == [5]
+
+
+def test_run_sums_equal_reduceat_even_when_the_running_sum_wraps():
+    """The voxel sums are differences of an int64 running sum: equal to np.add.reduceat for runs of any length,
+    also where the running sum passes 2**63 (each run's own sum fits), since int64 arithmetic wraps."""
+    from mri3d.terrain.grid import _run_sums
+
+    rng = np.random.default_rng(3)
+    lengths = rng.integers(1, 5, 20_000)
+    starts = np.r_[0, np.cumsum(lengths)[:-1]]
+    small = rng.integers(-10**6, 10**6, lengths.sum())
+    large = rng.integers(2**60, 2**61, lengths.sum())      # runs of at most 4 fit; the running sum wraps often
+    for values in (small, large):
+        np.testing.assert_array_equal(_run_sums(values, starts), np.add.reduceat(values, starts))
+    assert np.cumsum(large)[-1] != large.astype(object).sum()  # the running sum did wrap
