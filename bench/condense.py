@@ -5,7 +5,10 @@ with at most 1.5 GB of memory above the input, chunked. Each measurement is a ch
 interpreter for mri3d; a Python with Open3D for the peer) that loads the points from .npy files, then
 reports its CPU seconds (user + system of its own thread pool), its wall seconds, the voxel count and its
 peak resident memory above what it held once the input was loaded. The two run alternately for
-``--rounds`` rounds and the medians are compared: the machine is shared, so only same-run ratios count.
+``--rounds`` rounds and the medians are compared: the machine is shared, so only same-run ratios count. Both
+children of a round are pinned to the same core, the core alternating between rounds, and the medians per
+core are reported too: on this VM a process on core 0 spends up to 0.3 CPU-s more in the kernel on the same
+page faults than on core 1 (measured with ``taskset``), which made unpinned runs bimodal.
 
 Inputs (seeded, written to a temporary folder):
 - ``drive``: 10 M points arriving pair by pair along a 400 m track (each pair sees 3-25 m ahead and +-12 m
@@ -20,7 +23,7 @@ Open3D: taken from this interpreter if it imports, else from ``--open3d-python``
 ``bench/.open3d-venv`` is made with ``pip install open3d-cpu plotly dash`` (its import needs the last two;
 the project's own environment is not touched). Without it the peer is skipped and said so.
 
-    python bench/condense.py [--points 10000000] [--rounds 3] [--voxel-m 0.1] [--out PATH]
+    python bench/condense.py [--points 10000000] [--rounds 4] [--voxel-m 0.1] [--out PATH]
 """
 
 from __future__ import annotations
@@ -103,16 +106,18 @@ def child(kind: str, points: str, colours: str | None, voxel_m: float) -> dict:
             "input_gb": (p.nbytes + c.nbytes) / 1e9, "peak_above_input_gb": (peak - loaded) / 1e9}
 
 
-def run_child(python: str, kind: str, points: Path, colours: Path | None, voxel_m: float) -> dict:
+def run_child(python: str, kind: str, points: Path, colours: Path | None, voxel_m: float, core: int) -> dict:
+    """The child's report, the child pinned to ``core``."""
     cmd = [python, str(Path(__file__).resolve()), "--child", kind, "--child-points", str(points),
            "--voxel-m", str(voxel_m)]
     if colours is not None:
         cmd += ["--child-colours", str(colours)]
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    done = subprocess.run(cmd, capture_output=True, text=True, check=False, env=env)
+    done = subprocess.run(cmd, capture_output=True, text=True, check=False, env=env,
+                          preexec_fn=lambda: os.sched_setaffinity(0, {core}))
     if done.returncode:
         raise RuntimeError(f"{kind} child failed: {done.stderr[-2000:]}")
-    return json.loads(done.stdout.strip().splitlines()[-1])
+    return {**json.loads(done.stdout.strip().splitlines()[-1]), "core": core}
 
 
 # ---- Open3D --------------------------------------------------------------------------------
@@ -148,11 +153,13 @@ def median_of(runs: list[dict], key: str) -> float:
 
 def compare(name: str, points: Path, colours: Path | None, voxel_m: float, rounds: int, peer: str | None) -> dict:
     runs: dict[str, list[dict]] = {"mri3d": [], "open3d": []}
+    cores = sorted(os.sched_getaffinity(0))
     for k in range(rounds):
-        runs["mri3d"].append(run_child(sys.executable, "mri3d", points, colours, voxel_m))
+        core = cores[k % len(cores)]
+        runs["mri3d"].append(run_child(sys.executable, "mri3d", points, colours, voxel_m, core))
         if peer:
-            runs["open3d"].append(run_child(peer, "open3d", points, colours, voxel_m))
-        print(f"condense {name}: round {k + 1}/{rounds}: mri3d {runs['mri3d'][-1]['cpu_s']:.2f} CPU-s"
+            runs["open3d"].append(run_child(peer, "open3d", points, colours, voxel_m, core))
+        print(f"condense {name}: round {k + 1}/{rounds} on core {core}: mri3d {runs['mri3d'][-1]['cpu_s']:.2f} CPU-s"
               + (f", open3d {runs['open3d'][-1]['cpu_s_without_conversion']:.2f}" if peer else ""), file=sys.stderr)
     out = {"points": runs["mri3d"][0]["points"], "voxel_m": voxel_m, "rounds": rounds,
            "input_gb": runs["mri3d"][0]["input_gb"],
@@ -171,13 +178,23 @@ def compare(name: str, points: Path, colours: Path | None, voxel_m: float, round
                                                                / out["open3d"]["voxel_down_sample_cpu_s_p50"])
         out["cpu_ratio_mri3d_over_open3d_with_conversion"] = (out["mri3d"]["cpu_s_p50"]
                                                              / out["open3d"]["with_numpy_conversion_cpu_s_p50"])
+        out["by_core"] = {}
+        for core in sorted({r["core"] for r in runs["mri3d"]}):
+            mine = [r for r in runs["mri3d"] if r["core"] == core]
+            theirs = [r for r in o3d if r["core"] == core]
+            out["by_core"][str(core)] = {
+                "rounds": len(mine), "mri3d_cpu_s_p50": median_of(mine, "cpu_s"),
+                "open3d_voxel_down_sample_cpu_s_p50": median_of(theirs, "cpu_s_without_conversion"),
+                "cpu_ratio_mri3d_over_open3d_voxel_down_sample": (median_of(mine, "cpu_s")
+                                                                  / median_of(theirs, "cpu_s_without_conversion"))}
+    out["mri3d"]["cores"] = [r["core"] for r in runs["mri3d"]]
     return out
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--points", type=int, default=10_000_000)
-    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--rounds", type=int, default=4)
     parser.add_argument("--voxel-m", type=float, default=0.1)
     parser.add_argument("--open3d-python", help="a Python with open3d (default: see the module docstring)")
     parser.add_argument("--sections", default="drive,shuffled,plane")
@@ -214,8 +231,8 @@ def main() -> int:
             result["plane"] = {}
             for up in (0.0, 0.05):
                 np.save(work / "plane.npy", plane_points(2_000_000, up))
-                mine = run_child(sys.executable, "mri3d", work / "plane.npy", None, args.voxel_m)
-                theirs = run_child(peer, "open3d", work / "plane.npy", None, args.voxel_m) if peer else None
+                mine = run_child(sys.executable, "mri3d", work / "plane.npy", None, args.voxel_m, min(os.sched_getaffinity(0)))
+                theirs = run_child(peer, "open3d", work / "plane.npy", None, args.voxel_m, min(os.sched_getaffinity(0))) if peer else None
                 result["plane"][f"up_{up:.2f}_m"] = {"points": mine["points"], "mri3d_voxels": mine["voxels"],
                                                      "open3d_voxels": theirs["voxels"] if theirs else None,
                                                      "columns_of_the_plane": round(200 * 20 / args.voxel_m ** 2)}
