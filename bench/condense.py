@@ -231,8 +231,9 @@ def main() -> int:
             result["plane"] = {}
             for up in (0.0, 0.05):
                 np.save(work / "plane.npy", plane_points(2_000_000, up))
-                mine = run_child(sys.executable, "mri3d", work / "plane.npy", None, args.voxel_m, min(os.sched_getaffinity(0)))
-                theirs = run_child(peer, "open3d", work / "plane.npy", None, args.voxel_m, min(os.sched_getaffinity(0))) if peer else None
+                core = min(os.sched_getaffinity(0))
+                mine = run_child(sys.executable, "mri3d", work / "plane.npy", None, args.voxel_m, core)
+                theirs = run_child(peer, "open3d", work / "plane.npy", None, args.voxel_m, core) if peer else None
                 result["plane"][f"up_{up:.2f}_m"] = {"points": mine["points"], "mri3d_voxels": mine["voxels"],
                                                      "open3d_voxels": theirs["voxels"] if theirs else None,
                                                      "columns_of_the_plane": round(200 * 20 / args.voxel_m ** 2)}
