@@ -188,11 +188,6 @@ class Ingestor:
             raise SkipPair(exc.code, exc.reason) from exc
         return {name: camera_pose(imu, self.source.rig.cameras[name].mounting) for name in exposure.images}
 
-    def store_exposure(self, exposure: Exposure) -> bool:
-        """Store one exposure whole; True if stored now, False if it was there already."""
-        poses = self._plan(exposure)
-        return poses is not None and self._write(exposure, poses, *self._read_and_prepare(exposure, poses))
-
     def _plan(self, exposure: Exposure) -> dict[str, CameraPose] | None:
         """The exposure's camera poses, None if it is stored already (database reads: the ingesting thread)."""
         return None if self._already_stored(exposure) else self._poses(exposure)

@@ -158,7 +158,7 @@ class RetrievalIndex:
 
 def _own_copy(read: faiss.IndexIDMap2) -> faiss.IndexIDMap2:
     """The same codes and ids in this process's memory (``faiss.clone_index`` keeps a mapping's views, and
-    serialising 820 MB takes 5 s; this takes 1 s at 100,000 images)."""
+    serialising 820 MB takes 5.6 s; this takes 1-2.5 s at 100,000 images)."""
     codes = faiss.downcast_index(read.index)
     copy = faiss.IndexIDMap2(_codes(read.d))
     faiss.downcast_index(copy.index).add_sa_codes(

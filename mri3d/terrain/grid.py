@@ -280,18 +280,29 @@ class VoxelGrid:
         return pos, rgb, count.copy()
 
 
+def _sums_in_one_bincount(slot: np.ndarray, columns: list, bits: int, m: int) -> list[np.ndarray]:
+    """Per-slot int64 sums of whole-number ``columns`` (each (n,)) from one float64 bincount of
+    ``columns[0] + columns[1] * 2**bits + ...``: exact when every slot's sum of every column is below
+    ``2**bits`` and ``len(columns) * bits <= 52``, so that the packed sums stay below 2**53 and split back."""
+    scale = float(1 << bits)
+    weights = np.multiply(columns[-1], scale, dtype=np.float64)
+    for column in columns[-2:0:-1]:
+        weights += column
+        weights *= scale
+    weights += columns[0]
+    packed = np.bincount(slot, weights=weights, minlength=m).astype(np.int64)
+    low = (1 << bits) - 1
+    return [(packed >> (bits * k)) & low for k in range(len(columns) - 1)] + [packed >> (bits * (len(columns) - 1))]
+
+
 def _residual_sums(slot: np.ndarray, residual: np.ndarray, m: int, bound: int, out: np.ndarray) -> None:
     """Per-slot sums of the (3, n) whole-micrometre residuals (each in [0, voxel_q)) into ``out`` (3, m) int64.
 
     float64 bincounts of whole numbers whose sums stay below 2**53 are exact. East and north share one when
-    every sum is below 2**26 (``bound``: the largest count of a slot times voxel_q, 671 points of a 10 cm voxel):
-    east + north * 2**26 then stays below 2**52 and splits back.
+    every sum is below 2**26 (``bound``: the largest count of a slot times voxel_q, 671 points of a 10 cm voxel).
     """
     if bound < (1 << 26):
-        both = residual[1] * float(1 << 26)
-        both += residual[0]
-        packed = np.bincount(slot, weights=both, minlength=m).astype(np.int64)
-        out[0], out[1] = packed & ((1 << 26) - 1), packed >> 26
+        out[0], out[1] = _sums_in_one_bincount(slot, [residual[0], residual[1]], 26, m)
     else:
         out[0] = np.bincount(slot, weights=residual[0], minlength=m)
         out[1] = np.bincount(slot, weights=residual[1], minlength=m)
@@ -301,24 +312,15 @@ def _residual_sums(slot: np.ndarray, residual: np.ndarray, m: int, bound: int, o
 def _colour_sums(slot: np.ndarray, c: np.ndarray, m: int, most: int, out: np.ndarray) -> None:
     """Per-slot sums of the uint8 colours ``c`` (n, 3) into ``out`` (3, m) int64.
 
-    All three share one float64 bincount when every sum fits in 17 bits (``most``, the largest count of a slot,
-    below 2**17 / 256 = 512 points): red + green * 2**17 + blue * 2**34 stays below 2**51, exact, and splits
-    back. Up to 2**26 / 256 points red and green share one (26 bits each), blue has its own.
+    All three share one float64 bincount below 2**17 / 256 = 512 points in a slot (``most``, the largest count
+    of a slot: every sum then fits in 17 bits); red and green share one below 2**26 / 256 points (26 bits each)
+    and blue has its own; beyond that each colour has its own.
     """
     if most < (1 << 17) // 256:
-        every = c[:, 2].astype(np.float64)
-        every *= float(1 << 17)
-        every += c[:, 1]
-        every *= float(1 << 17)
-        every += c[:, 0]
-        packed = np.bincount(slot, weights=every, minlength=m).astype(np.int64)
-        low = (1 << 17) - 1
-        out[0], out[1], out[2] = packed & low, (packed >> 17) & low, packed >> 34
+        out[0], out[1], out[2] = _sums_in_one_bincount(slot, [c[:, 0], c[:, 1], c[:, 2]], 17, m)
         return
     if most < (1 << 26) // 256:
-        both = c[:, 0] + c[:, 1] * float(1 << 26)
-        packed = np.bincount(slot, weights=both, minlength=m).astype(np.int64)
-        out[0], out[1] = packed & ((1 << 26) - 1), packed >> 26
+        out[0], out[1] = _sums_in_one_bincount(slot, [c[:, 0], c[:, 1]], 26, m)
     else:
         out[0] = np.bincount(slot, weights=c[:, 0], minlength=m)
         out[1] = np.bincount(slot, weights=c[:, 1], minlength=m)
