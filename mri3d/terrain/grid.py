@@ -83,9 +83,10 @@ def _unpack(key: np.ndarray, k: int) -> np.ndarray:
     return out
 
 
-MERGE_MIN_ROWS = 1 << 20
+MERGE_MIN_ROWS = 1 << 22
 """Rows of added data held back before they are merged into the sorted accumulator (amortised: a merge also
-waits until the held rows outnumber the merged ones, so a long drive is merged O(log n) times, not per chunk)."""
+waits until the held rows outnumber the merged ones, so a long drive is merged O(log n) times, not per chunk).
+4 M rows are at most 235 MB held (7 int64 sums a row); 10 M drive points at 10 cm then merge once, at the end."""
 
 CHUNK_POINTS = 1 << 20
 """Points a :class:`VoxelGrid` reduces at a time (bounded memory whatever one ``add`` is given)."""
@@ -273,10 +274,22 @@ class VoxelGrid:
 
     def points(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(M, 3) mean ENU positions, (M, 3) uint8 mean colours, (M,) int64 counts; voxel-key order."""
-        s = self._acc.sums
-        count = s[:, 0]
-        pos = self.origin_enu + (s[:, 1:4] / count[:, None]) * QUANTUM_M
-        rgb = ((2 * s[:, 4:7] + count[:, None]) // (2 * count[:, None])).astype(np.uint8)
+        rows = self._acc.sums.T                            # (7, M): one contiguous row per sum
+        count = rows[0]
+        pos = np.empty((len(count), 3))
+        for j in range(3):
+            np.divide(rows[1 + j], count, out=pos[:, j])
+        pos *= QUANTUM_M
+        pos += self.origin_enu
+        # round half up: floor((2 sum + count) / (2 count)); float64 gives the integer quotient exactly (both
+        # are whole numbers below 2**53 and a quotient that is not whole is >= 1 / (2 count) from the next one)
+        twice, mean = np.multiply(count, 2.0), np.empty(len(count))
+        rgb = np.empty((len(count), 3), dtype=np.uint8)
+        for j in range(3):
+            np.multiply(rows[4 + j], 2.0, out=mean)
+            mean += count
+            mean /= twice
+            rgb[:, j] = np.floor(mean, out=mean)
         return pos, rgb, count.copy()
 
 

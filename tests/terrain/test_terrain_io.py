@@ -327,6 +327,31 @@ def test_voxel_sums_exact_however_many_points_one_voxel_holds():
         np.testing.assert_array_equal(pos[0], q / n * 1e-6)
 
 
+def test_mean_colour_rounds_every_half_up():
+    """Voxel k holds k + 1 points whose colour sums land on every remainder of the division, the halves
+    included (sum = j * (k + 1) + r): the mean colour must be the integer quotient floor((2 sum + n) / (2 n))."""
+    rng = np.random.default_rng(9)
+    points, colours = [], []
+    for k in range(60):
+        n = k + 1
+        target = rng.integers(0, 255 * n + 1, 3)                    # any sum n uint8 colours can make
+        c = np.zeros((n, 3), np.int64)
+        for j in range(3):
+            c[:, j] = target[j] // n
+            c[: target[j] % n, j] += 1                              # n colours summing to target[j]
+        points.append(np.full((n, 3), 0.05) + (0.1 * k, 0.0, 0.0))
+        colours.append(c.astype(np.uint8))
+    p, c = np.vstack(points), np.vstack(colours)
+    g = VoxelGrid(0.1)
+    g.add(p, c)
+    _, rgb, count = g.points()
+    assert count.tolist() == list(range(1, 61))
+    sums = np.array([cc.astype(np.int64).sum(axis=0) for cc in colours])
+    n = count[:, None]
+    assert np.array_equal(rgb, (2 * sums + n) // (2 * n))
+    assert np.any((2 * sums) % (2 * n) == n)                         # exact halves were among them
+
+
 def test_voxel_grid_refuses_a_bad_point_in_a_late_chunk_and_keeps_what_it_had(monkeypatch):
     from mri3d.terrain import grid
 
