@@ -251,15 +251,14 @@ class VoxelGrid:
                 sums[1 + j] = _run_sums(np.take(q[j].astype(np.int64), order), starts)
                 sums[4 + j] = _run_sums(np.take(c[:, j].astype(np.int64), order), starts)
             return keys, sums
-        idx -= lo[:, None]
-        linear = ((idx[0] * extent[1] + idx[1]) * extent[2] + idx[2]).astype(np.int64)
+        linear = _linear_cells(idx, lo, extent)
         count = np.bincount(linear, minlength=cells)
         occupied = np.flatnonzero(count > 0)    # ascending: ascending keys too (on bools: 7x faster than on ints)
         m = len(occupied)
         compact = np.empty(cells, dtype=np.int32 if m < 2 ** 31 else np.int64)
         compact[occupied] = np.arange(m)
         slot = compact[linear]
-        voxel = np.stack(np.unravel_index(occupied, tuple(int(e) for e in extent))) + lo[:, None]
+        voxel = _cell_voxels(occupied, lo, extent)
         sums = np.empty((7, m), dtype=np.int64)
         sums[0] = count[occupied]
         most = int(sums[0].max())
@@ -267,7 +266,7 @@ class VoxelGrid:
         for j in range(3):  # then each voxel's edge back: whole micrometres from the origin
             sums[1 + j] += sums[0] * (voxel[j] * self.voxel_q)
         _colour_sums(slot, c, m, most, sums[4:7])
-        return _pack(voxel.T), sums
+        return _pack_rows(voxel), sums
 
     def __len__(self) -> int:
         return len(self._acc.keys)
@@ -291,6 +290,40 @@ class VoxelGrid:
             mean /= twice
             rgb[:, j] = np.floor(mean, out=mean)
         return pos, rgb, count.copy()
+
+
+def _linear_cells(idx: np.ndarray, lo: np.ndarray, extent: np.ndarray) -> np.ndarray:
+    """int64 row-major cell number in the box from ``lo`` (int64, 3) of ``extent`` cells of each (3, n) float
+    voxel index (whole numbers): ((i - lo_0) * extent_1 + j - lo_1) * extent_2 + k - lo_2, with the corner's own
+    number taken off at the end (float64 stays exact: every term is a whole number below 2**53)."""
+    corner = float((lo[0] * extent[1] + lo[1]) * extent[2] + lo[2])
+    linear = np.multiply(idx[0], float(extent[1]))
+    linear += idx[1]
+    linear *= float(extent[2])
+    linear += idx[2]
+    linear -= corner
+    return linear.astype(np.int64)
+
+
+def _cell_voxels(cells: np.ndarray, lo: np.ndarray, extent: np.ndarray) -> np.ndarray:
+    """(3, m) int64 voxel indices of the row-major cell numbers ``cells`` of the box from ``lo``."""
+    plane = int(extent[1]) * int(extent[2])
+    x = cells // plane
+    rest = cells - x * plane
+    y = rest // int(extent[2])
+    z = rest - y * int(extent[2])
+    x += lo[0]
+    y += lo[1]
+    z += lo[2]
+    return np.stack([x, y, z])
+
+
+def _pack_rows(voxel: np.ndarray) -> np.ndarray:
+    """:func:`_pack` of (3, m) int64 voxel indices already known to be in range (one row each)."""
+    key = (voxel[0] + _HALF) << (2 * _BITS)
+    key |= (voxel[1] + _HALF) << _BITS
+    key |= voxel[2] + _HALF
+    return key
 
 
 def _sums_in_one_bincount(slot: np.ndarray, columns: list, bits: int, m: int) -> list[np.ndarray]:
