@@ -1,5 +1,6 @@
 """The numbered schema migrations for PostgreSQL/PostGIS: the same tables, columns and names as the SQLite
-migrations of :mod:`mri3d.db.schema` (0001..0006), in PostgreSQL types.
+migrations of :mod:`mri3d.db.schema` (0001..0007), in PostgreSQL types (0007 is PostgreSQL's own: change
+notifications for the per-process pair rows of :mod:`mri3d.db.postgres`; on SQLite it does nothing).
 
 Types: ``bigint`` identity ids, ``double precision`` floats, ``text`` for ISO 8601 times and JSON matrices
 (decoded exactly as on SQLite), ``bytea`` for feature/landmark/retrieval blobs. Mixed-case column names
@@ -113,6 +114,21 @@ CREATE TABLE token (
     sha256 text NOT NULL UNIQUE, created_at text NOT NULL, revoked_at text);
 """
 
+CHANGE_CHANNEL = "mri3d_rows_changed"
+"""The NOTIFY channel of migration 0007: a statement that updates, deletes or truncates rows of a table a pair row
+is made of (``PAIR_SQL``) notifies it with the table's name (delivered when its transaction commits)."""
+
+_CHANGE_TABLES = ("project", "drive", "pair", "image", "pose")
+M0007_CHANGE_NOTIFY = f"""
+CREATE FUNCTION mri3d_notify_rows_changed() RETURNS trigger LANGUAGE plpgsql AS $$
+BEGIN
+    PERFORM pg_notify('{CHANGE_CHANNEL}', TG_TABLE_NAME);
+    RETURN NULL;
+END $$;
+""" + "".join(f"""
+CREATE TRIGGER {table}_notify_changed AFTER UPDATE OR DELETE OR TRUNCATE ON {table}
+    FOR EACH STATEMENT EXECUTE FUNCTION mri3d_notify_rows_changed();""" for table in _CHANGE_TABLES)
+
 MIGRATIONS: list[tuple[str, str]] = [
     ("0001_core", M0001_CORE),
     ("0002_terrain_map", M0002_TERRAIN_MAP),
@@ -120,6 +136,7 @@ MIGRATIONS: list[tuple[str, str]] = [
     ("0004_landmarks_retrieval", M0004_LANDMARKS_RETRIEVAL),
     ("0005_adjustment", M0005_ADJUSTMENT),
     ("0006_token", M0006_TOKEN),
+    ("0007_change_notify", M0007_CHANGE_NOTIFY),
 ]
 
 _BOOKKEEPING = "CREATE TABLE IF NOT EXISTS migrations (name text PRIMARY KEY, applied_at text NOT NULL)"

@@ -159,3 +159,10 @@ def m0006_token(db: Database) -> None:
         "role TEXT NOT NULL CHECK (role IN ('reader', 'editor', 'admin')), sha256 TEXT NOT NULL UNIQUE, "
         "created_at TEXT NOT NULL, revoked_at TEXT) STRICT"
     )
+
+
+@migrations(name="0007_change_notify")
+def m0007_change_notify(db: Database) -> None:
+    """Nothing on SQLite. On PostgreSQL, 0007 makes a change to the rows a pair row is made of notify the
+    servers that keep pair rows per process (:mod:`mri3d.db.pg_schema`); SQLite stores are in-process and read
+    a pair row in tens of microseconds, so nothing is kept. The number keeps both backends' lists the same."""

@@ -357,3 +357,135 @@ def test_a_forked_worker_gets_its_own_pool(pg_copy):
     assert os.waitstatus_to_exitcode(status) == 0 and child == before
     with open_store(url, images_dir=images) as store:  # the parent's pooled connection was not disturbed
         assert store.counts() == before
+
+
+# ---- pair rows kept per process --------------------------------------------------------------------------------
+
+NEW_POSE = """
+import sys
+import numpy as np
+from mri3d.storage import open_store
+url, images, image_id = sys.argv[1], sys.argv[2], int(sys.argv[3])
+with open_store(url, images_dir=images) as store:
+    image = store.get_image(image_id)
+    T = np.array(image["T_enu_from_cam"], float)
+    T[:3, 3] += (0.01, 0.0, 0.0)
+    with store.write() as tx:
+        pose_id = tx.set_current_pose(image_id, "imported", T, np.array(image["pose_covariance"], float), "moved",
+                                      image["lat_deg"], image["lon_deg"], image["h_m"])
+print(pose_id)
+"""
+
+
+def _new_pose_from_another_process(url: str, images, image_id: int) -> int:
+    done = subprocess.run([sys.executable, "-c", NEW_POSE, url, str(images), str(image_id)], capture_output=True,
+                          text=True, check=True, timeout=120)
+    return int(done.stdout.strip().splitlines()[-1])
+
+
+def _borrowed(store: PostgresStore) -> bool:
+    return store._PostgresStore__conn is not None
+
+
+def _left_pose_once_changed(url: str, images, old_pose_id: int, deadline_s: float = 30.0) -> int:
+    """The pair's left pose id as this process reads it, polled until it is not ``old_pose_id`` (a notification
+    is delivered asynchronously) or the deadline passes."""
+    t_end = time.monotonic() + deadline_s
+    while True:
+        with open_store(url, images_dir=images) as store:
+            pose_id = store.get_pair(1)["left_pose_id"]
+        if pose_id != old_pose_id or time.monotonic() > t_end:
+            return pose_id
+        time.sleep(0.01)
+
+
+def test_a_kept_pair_row_costs_no_connection_and_a_change_from_another_process_reaches_it(pg_copy):
+    url, images = pg_copy
+    with open_store(url, images_dir=images) as store:
+        first = store.get_pair(1)
+    with open_store(url, images_dir=images) as store:
+        again = store.get_pair(1)
+        assert again == first and not _borrowed(store)      # kept: no pool connection, no round trip
+        again["frame"] = "changed by a caller"               # a caller's copy
+        assert store.get_pair(1)["frame"] == first["frame"]
+        assert store.get_pair(10**9) is None and _borrowed(store)   # an unknown id is read, and never kept
+    new_pose = _new_pose_from_another_process(url, images, first["left_image_id"])
+    assert new_pose != first["left_pose_id"]
+    assert _left_pose_once_changed(url, images, first["left_pose_id"]) == new_pose
+
+
+def test_this_process_sees_its_own_write_at_once(pg_copy, monkeypatch):
+    """Without waiting for the notification: here notifications are not even read."""
+    from mri3d.db.postgres import _PairRows
+
+    url, images = pg_copy
+    monkeypatch.setattr(_PairRows, "_take_notifications", lambda self: True)
+    with open_store(url, images_dir=images) as store:
+        row = store.get_pair(1)
+        image = store.get_image(row["left_image_id"])
+        with store.write() as tx:
+            pose_id = tx.set_current_pose(image["id"], "imported", np.array(image["T_enu_from_cam"], float),
+                                          np.array(image["pose_covariance"], float), "again", image["lat_deg"],
+                                          image["lon_deg"], image["h_m"])
+        assert store.get_pair(1)["left_pose_id"] == pose_id  # no waiting for the notification
+
+
+def test_without_its_listener_a_process_keeps_nothing_and_reads_every_change(pg_copy, monkeypatch):
+    """The listener's session is ended by the server; a change made while it is gone is read, not missed; once a
+    new listener is connected (retried at most every RETRY_S) rows are kept again."""
+    from mri3d.db.postgres import _PairRows, _pool_for
+
+    url, images = pg_copy
+    with open_store(url, images_dir=images) as store:
+        first = store.get_pair(1)
+    pairs = _pool_for(url).pairs
+    listener_pid = pairs._listener.pgconn.backend_pid
+    with psycopg.connect(url, autocommit=True) as admin:
+        admin.execute("SELECT pg_terminate_backend(%s)", [listener_pid])
+        t_end = time.monotonic() + 30
+        while admin.execute("SELECT count(*) FROM pg_stat_activity WHERE pid = %s", [listener_pid]).fetchone()[0]:
+            assert time.monotonic() < t_end, "the listener's session did not end"
+            time.sleep(0.01)
+    monkeypatch.setattr(_PairRows, "RETRY_S", 3600.0)        # no new listener for now
+    new_pose = _new_pose_from_another_process(url, images, first["left_image_id"])
+    with open_store(url, images_dir=images) as store:
+        assert store.get_pair(1)["left_pose_id"] == new_pose and _borrowed(store)
+        assert pairs._listener is None
+        assert store.get_pair(1)["left_pose_id"] == new_pose   # read again: nothing is kept without a listener
+    monkeypatch.setattr(_PairRows, "RETRY_S", 0.0)
+    pairs._next_try = 0.0
+    with open_store(url, images_dir=images) as store:
+        store.get_pair(1)                                      # connects a new listener, then keeps the row
+    assert pairs._listener is not None
+    with open_store(url, images_dir=images) as store:
+        assert store.get_pair(1)["left_pose_id"] == new_pose and not _borrowed(store)
+
+
+def test_a_row_read_while_a_change_arrives_is_not_kept(pg_copy):
+    from mri3d.db.postgres import _pool_for
+
+    url, images = pg_copy
+    open_store(url, images_dir=images).close()
+    pairs = _pool_for(url).pairs
+
+    def read_while_changed():
+        pairs.forget()   # as a notification taken by another thread during the read
+        return {"id": 1, "seen": "before the change"}
+
+    assert pairs.get(1, read_while_changed)["seen"] == "before the change"
+    assert pairs.get(1, lambda: {"id": 1, "seen": "after"})["seen"] == "after"   # read again, not kept
+    assert pairs.get(1, lambda: {"id": 1, "seen": "not read"})["seen"] == "after"  # now kept
+
+
+def test_pair_rows_can_be_switched_off(pg_copy, monkeypatch):
+    from mri3d.db.postgres import _pool_for
+
+    url, images = pg_copy
+    release(url)
+    monkeypatch.setenv("MRI3D_PG_PAIR_ROWS", "0")
+    with open_store(url, images_dir=images) as store:
+        store.get_pair(1)
+    with open_store(url, images_dir=images) as store:
+        assert store.get_pair(1)["id"] == 1 and _borrowed(store)
+    assert _pool_for(url).pairs is None
+    release(url)
