@@ -401,6 +401,7 @@ def _child_main(conn, factory, config: dict, nice: int) -> None:
     closes."""
     global _IN_CHILD
     _IN_CHILD = True
+    os.environ["MRI3D_PG_PAIR_ROWS"] = "0"  # few requests and long idle spells: no listener session of its own
     if nice:
         os.nice(nice)
     app = factory(config)

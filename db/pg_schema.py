@@ -115,10 +115,12 @@ CREATE TABLE token (
 """
 
 CHANGE_CHANNEL = "mri3d_rows_changed"
-"""The NOTIFY channel of migration 0007: a statement that updates, deletes or truncates rows of a table a pair row
-is made of (``PAIR_SQL``) notifies it with the table's name (delivered when its transaction commits)."""
+"""The NOTIFY channel of migration 0007: a change to the rows of a table a pair row is made of (``PAIR_SQL``)
+notifies it with the table's name, delivered when its transaction commits; :func:`migrate` notifies it too."""
 
-_CHANGE_TABLES = ("project", "drive", "pair", "image", "pose")
+CHANGE_TABLES = ("project", "drive", "pair", "image", "pose")
+"""The tables of ``PAIR_SQL`` (a test holds the two together)."""
+
 M0007_CHANGE_NOTIFY = f"""
 CREATE FUNCTION mri3d_notify_rows_changed() RETURNS trigger LANGUAGE plpgsql AS $$
 BEGIN
@@ -127,7 +129,13 @@ BEGIN
 END $$;
 """ + "".join(f"""
 CREATE TRIGGER {table}_notify_changed AFTER UPDATE OR DELETE OR TRUNCATE ON {table}
-    FOR EACH STATEMENT EXECUTE FUNCTION mri3d_notify_rows_changed();""" for table in _CHANGE_TABLES)
+    FOR EACH STATEMENT EXECUTE FUNCTION mri3d_notify_rows_changed();"""
+                for table in CHANGE_TABLES if table != "image") + """
+-- an image gets its first pose by an UPDATE right after its INSERT (ingest): no pair row can name it before
+CREATE TRIGGER image_notify_changed AFTER UPDATE ON image
+    FOR EACH ROW WHEN (OLD.pose_id IS NOT NULL) EXECUTE FUNCTION mri3d_notify_rows_changed();
+CREATE TRIGGER image_notify_removed AFTER DELETE OR TRUNCATE ON image
+    FOR EACH STATEMENT EXECUTE FUNCTION mri3d_notify_rows_changed();"""
 
 MIGRATIONS: list[tuple[str, str]] = [
     ("0001_core", M0001_CORE),
@@ -167,4 +175,6 @@ def migrate(conn, now: str) -> list[str]:
             if name in todo:
                 conn.execute(sql)
                 conn.execute("INSERT INTO migrations (name, applied_at) VALUES (%s, %s)", [name, now])
+        if todo:  # kept pair rows were read under the old schema
+            conn.execute("SELECT pg_notify(%s, 'migration')", [CHANGE_CHANNEL])
     return todo

@@ -3,8 +3,9 @@
 under an ``images_dir`` exactly as SQLite's ``<db>.images/`` (several servers may share the folder).
 
 Connections come from one ``psycopg_pool.ConnectionPool`` per (URL, process id), created at first use, so
-workers forked after start each get their own; opening a store borrows a connection (cheap), ``close()``
-returns it. Reads run in autocommit (each statement sees the latest commits, readers never block);
+workers forked after start each get their own; a store borrows a connection at its first query (cheap),
+``close()`` returns it; in ``mri3d serve``'s workers pair rows are kept per process (:class:`_PairRows`).
+Reads run in autocommit (each statement sees the latest commits, readers never block);
 ``write()`` is one PostgreSQL transaction that first takes a transaction-level advisory lock, so writers are
 serialised like SQLite's ``BEGIN IMMEDIATE`` and a pair is stored whole or not at all. Driver errors leave as
 :class:`DatabaseError`; the SQL lives in :mod:`mri3d.db.pg_records` and :mod:`mri3d.db.pg_schema`.
@@ -24,6 +25,7 @@ from typing import Iterator
 
 import numpy as np
 import psycopg
+from psycopg import pq
 from psycopg.rows import dict_row
 from psycopg_pool import ConnectionPool
 
@@ -90,14 +92,14 @@ def _same_doc(cls, model):
 
 class _Pool:
     """A connection pool of one process for one URL, whether its schema is known to be current, and the pair
-    rows the process keeps (None when $MRI3D_PG_PAIR_ROWS is 0)."""
+    rows the process keeps (only when $MRI3D_PG_PAIR_ROWS is 1, as ``mri3d serve`` sets it for its workers)."""
 
     def __init__(self, url: str):
         self.pool = ConnectionPool(url, min_size=1, max_size=pool_size(), open=True, name=redact(url),
                                    kwargs={"autocommit": True, "row_factory": dict_row,
                                            "connect_timeout": CONNECT_TIMEOUT_S})
         self.migrated = False
-        self.pairs = _PairRows(url) if os.environ.get("MRI3D_PG_PAIR_ROWS", "1") != "0" else None
+        self.pairs = _PairRows(url) if os.environ.get("MRI3D_PG_PAIR_ROWS") == "1" else None
 
     def close(self, timeout_s: float = 5.0) -> None:
         if self.pairs is not None:
@@ -107,23 +109,30 @@ class _Pool:
 
 class _PairRows:
     """Pair rows (``get_pair``) one process keeps while a LISTEN connection reports every change to the rows
-    they are made of (migration 0007's triggers on project, drive, pair, image and pose: any update, delete or
-    truncate forgets every kept row; inserts make new ids only, and an unknown id is never kept).
+    they are made of (migration 0007's triggers on project, drive, pair, image and pose: an update or delete of
+    an image that has a pose, any update, delete or truncate of the others, and each migration applied, forget
+    every kept row; inserts make new ids only, and an unknown id is never kept).
 
     A measurement then costs no round trip for its pair (0.16 ms of a 1.2 ms refusal, measured). Notifications
     are taken at each lookup (a non-blocking read of the listener's socket, about 1 us). A change committed by
-    another process or server is seen once its notification has arrived (tens of microseconds on one machine);
-    this process's own writes forget at once (:meth:`forget` after each commit). Without a live listener
-    nothing is kept: it is reconnected at most every :attr:`RETRY_S`, and a row read while a change arrives is
-    not kept (the generation count). A listener cut off without the TCP connection closing is noticed by TCP
-    keepalive (about 10 s).
+    another process or server is seen once its notification has arrived (well under a millisecond on one quiet
+    machine, more under load); this process's own writes forget at once (:meth:`forget` after each write
+    transaction, committed or not). Rows read inside a write transaction are never kept. The listener counts
+    as live only once a probe notification sent through the store's own connection has come back to it (a
+    standby, or a pooler that drops notifications, never passes). Without a live listener nothing is kept: it
+    is reconnected at most every :attr:`RETRY_S`, and a row read while a change arrives is not kept (the
+    generation count). A listener cut off without the TCP connection closing is noticed by TCP keepalive
+    (about 10 s); changes made with triggers disabled (``session_replication_role = replica``, a restore with
+    ``--disable-triggers``) are not notified at all.
     """
 
     MAX_ROWS = 10_000
     RETRY_S = 5.0
+    PROBE_TIMEOUT_S = 2.0
 
     def __init__(self, url: str):
         self._url = url
+        self._pid = os.getpid()
         self._lock = threading.Lock()
         self._rows: OrderedDict[int, dict] = OrderedDict()
         self._generation = 0
@@ -132,9 +141,12 @@ class _PairRows:
         self._next_try = 0.0
         self._closed = False
 
-    def get(self, pair_id: int, read) -> dict | None:
-        """The pair row of ``pair_id``: kept, or ``read()`` (and kept if nothing changed meanwhile)."""
-        self._ensure_listener()
+    def get(self, pair_id: int, read, probe) -> dict | None:
+        """The pair row of ``pair_id``: kept, or ``read()`` (and kept if nothing changed meanwhile). ``probe(channel,
+        payload)`` sends a notification through the connection ``read`` uses (when a listener is being made)."""
+        if os.getpid() != self._pid:  # carried across a fork: the listener's socket is the parent's
+            return read()
+        self._ensure_listener(probe)
         with self._lock:
             live = self._listener is not None and self._take_notifications()
             if live and pair_id in self._rows:
@@ -188,30 +200,44 @@ class _PairRows:
             self._forget()
         return True
 
-    def _ensure_listener(self) -> None:
-        """Connect and LISTEN when there is no listener and a try is due (outside the lock: other threads read
-        through meanwhile instead of waiting on a slow server)."""
+    def _ensure_listener(self, probe) -> None:
+        """Connect, LISTEN and probe when there is no listener and a try is due (outside the lock: other threads
+        read through meanwhile instead of waiting on a slow server)."""
         with self._lock:
             if self._listener is not None or self._connecting or self._closed or time.monotonic() < self._next_try:
                 return
             self._connecting, self._next_try = True, time.monotonic() + self.RETRY_S
         listener = None
         try:
-            listener = psycopg.connect(self._url, autocommit=True, connect_timeout=2, keepalives_idle=5,
-                                       keepalives_interval=2, keepalives_count=2)
-            listener.execute(f"LISTEN {pg_schema.CHANGE_CHANNEL}")
-        except psycopg.Error:
+            listener = self._listening_connection(probe)
+        finally:
+            with self._lock:
+                self._connecting = False
+                if listener is not None and not self._closed:
+                    self._listener, listener = listener, None
+                    self._forget()
             if listener is not None:
                 with contextlib.suppress(Exception):
                     listener.close()
-            listener = None
-        with self._lock:
-            self._connecting = False
-            if listener is not None and self._closed:
+
+    def _listening_connection(self, probe) -> psycopg.Connection | None:
+        """A connection that LISTENs and has received a probe sent through the store's connection, or None."""
+        listener = None
+        try:
+            listener = psycopg.connect(self._url, autocommit=True, connect_timeout=2, keepalives_idle=5,
+                                       keepalives_interval=2, keepalives_count=2)
+            listener.execute(f"LISTEN {pg_schema.CHANGE_CHANNEL}")
+            payload = f"probe {os.getpid()} {threading.get_ident()} {time.monotonic_ns()}"
+            probe(pg_schema.CHANGE_CHANNEL, payload)
+            for note in listener.notifies(timeout=self.PROBE_TIMEOUT_S):
+                if note.payload == payload:
+                    return listener
+        except (psycopg.Error, DatabaseError):
+            pass
+        if listener is not None:
+            with contextlib.suppress(Exception):
                 listener.close()
-            elif listener is not None:
-                self._listener = listener
-                self._forget()
+        return None
 
 
 _pools: dict[tuple[str, int], _Pool] = {}
@@ -497,9 +523,16 @@ class PostgresStore(_PgReads):
     def get_pair(self, pair_id: int) -> dict | None:
         if self.__closed:
             raise DatabaseError(f"the store of {self.location} is closed")
-        if self._pool.pairs is None:
+        in_transaction = self.__conn is not None and self.__conn.info.transaction_status != pq.TransactionStatus.IDLE
+        if self._pool.pairs is None or in_transaction:  # a row read inside a write may never be committed
             return _PgReads.get_pair(self, pair_id)
-        return self._pool.pairs.get(pair_id, lambda: _PgReads.get_pair(self, pair_id))
+        return self._pool.pairs.get(pair_id, lambda: _PgReads.get_pair(self, pair_id), self._notify)
+
+    def _notify(self, channel: str, payload: str) -> None:
+        try:
+            self._conn.execute("SELECT pg_notify(%s, %s)", [channel, payload])
+        except psycopg.Error as exc:
+            raise DatabaseError(_message(exc)) from exc
 
     get_pair.__doc__ = _Reads.get_pair.__doc__
 
@@ -524,5 +557,6 @@ class PostgresStore(_PgReads):
                     tx._open = False
         except psycopg.Error as exc:
             raise DatabaseError(_message(exc)) from exc
-        if self._pool.pairs is not None:
-            self._pool.pairs.forget()  # committed: this process's next read sees it (others on notification)
+        finally:  # committed or not: this process's next read goes to the server (others' on notification)
+            if self._pool.pairs is not None:
+                self._pool.pairs.forget()

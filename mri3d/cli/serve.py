@@ -72,6 +72,7 @@ def serve(db_path, host, port, workers, threads, timeout, heavy_processes, heavy
     check_port_free(host, port)
     # a worker's threads, its heavy requests' threads and one spare: no thread waits for a PostgreSQL connection
     os.environ.setdefault("MRI3D_PG_POOL_SIZE", str(threads + heavy_threads(heavy_processes, heavy_queue) + 1))
+    os.environ.setdefault("MRI3D_PG_PAIR_ROWS", "1")  # PostgreSQL: workers keep pair rows (README: Pair rows)
     with open_store(db_path) as store:  # create and migrate before the workers fork
         from mri3d.relocalize.retrieval import index_for
 

@@ -359,7 +359,7 @@ def test_a_forked_worker_gets_its_own_pool(pg_copy):
         assert store.counts() == before
 
 
-# ---- pair rows kept per process --------------------------------------------------------------------------------
+# ---- pair rows kept per process (mri3d serve's workers: MRI3D_PG_PAIR_ROWS=1) -----------------------------------
 
 NEW_POSE = """
 import sys
@@ -376,10 +376,33 @@ with open_store(url, images_dir=images) as store:
 print(pose_id)
 """
 
+NEW_PAIR = """
+import sys
+import numpy as np
+from mri3d.storage import open_store
+url, images = sys.argv[1], sys.argv[2]
+with open_store(url, images_dir=images) as store:
+    left, right = store.get_image(1), store.get_image(2)
+    def image(row, sha):
+        return {"camera_id": row["camera_id"], "t_s": 9999.0, "source_time": None, "source_path": None,
+                "lat_deg": 49.0, "lon_deg": 8.4, "h_m": 100.0,
+                "blob": {"sha256": sha, "size_bytes": 1, "media_type": "image/png"},
+                "pose": {"source": "direct", "T_enu_from_cam": np.eye(4), "covariance": np.eye(6)}}
+    with store.write() as tx:
+        pair_id, _ = tx.insert_pair(left["drive_id"], 9999.0, "late", image(left, "a" * 64), image(right, "b" * 64))
+print(pair_id)
+"""
 
-def _new_pose_from_another_process(url: str, images, image_id: int) -> int:
-    done = subprocess.run([sys.executable, "-c", NEW_POSE, url, str(images), str(image_id)], capture_output=True,
-                          text=True, check=True, timeout=120)
+
+@pytest.fixture
+def kept_rows(monkeypatch):
+    monkeypatch.setenv("MRI3D_PG_PAIR_ROWS", "1")
+
+
+def _run(script: str, *args) -> int:
+    env = {k: v for k, v in os.environ.items() if k != "MRI3D_PG_PAIR_ROWS"}   # a CLI-like process
+    done = subprocess.run([sys.executable, "-c", script, *map(str, args)], capture_output=True, text=True,
+                          check=True, timeout=120, env=env)
     return int(done.stdout.strip().splitlines()[-1])
 
 
@@ -399,7 +422,7 @@ def _left_pose_once_changed(url: str, images, old_pose_id: int, deadline_s: floa
         time.sleep(0.01)
 
 
-def test_a_kept_pair_row_costs_no_connection_and_a_change_from_another_process_reaches_it(pg_copy):
+def test_a_kept_pair_row_costs_no_connection_and_a_change_from_another_process_reaches_it(pg_copy, kept_rows):
     url, images = pg_copy
     with open_store(url, images_dir=images) as store:
         first = store.get_pair(1)
@@ -409,16 +432,45 @@ def test_a_kept_pair_row_costs_no_connection_and_a_change_from_another_process_r
         again["frame"] = "changed by a caller"               # a caller's copy
         assert store.get_pair(1)["frame"] == first["frame"]
         assert store.get_pair(10**9) is None and _borrowed(store)   # an unknown id is read, and never kept
-    new_pose = _new_pose_from_another_process(url, images, first["left_image_id"])
+    new_pose = _run(NEW_POSE, url, images, first["left_image_id"])
     assert new_pose != first["left_pose_id"]
     assert _left_pose_once_changed(url, images, first["left_pose_id"]) == new_pose
 
 
-def test_this_process_sees_its_own_write_at_once(pg_copy, monkeypatch):
+def test_a_new_pair_elsewhere_leaves_the_kept_rows_alone(pg_copy, kept_rows):
+    """Ingest gives each new image its first pose by an UPDATE: that must not notify (no kept row can name an
+    image without a pose). Notifications arrive in commit order, so every one the insert caused has arrived
+    once a marker sent after it has."""
+    from mri3d.db.postgres import _pool_for
+
+    url, images = pg_copy
+    with open_store(url, images_dir=images) as store:
+        store.get_pair(1)
+    pairs = _pool_for(url).pairs
+    new_pair = _run(NEW_PAIR, url, images)
+    with psycopg.connect(url, autocommit=True) as other:
+        other.execute("SELECT pg_notify('mri3d_rows_changed', 'marker')")
+    seen, t_end = [], time.monotonic() + 30
+    with pairs._lock:
+        pg = pairs._listener.pgconn
+        while "marker" not in seen and time.monotonic() < t_end:
+            pg.consume_input()
+            while (note := pg.notifies()) is not None:
+                seen.append(note.extra.decode())
+            time.sleep(0.005)
+    assert seen == ["marker"]
+    with open_store(url, images_dir=images) as store:
+        assert store.get_pair(1)["id"] == 1 and not _borrowed(store)   # still kept
+        assert store.get_pair(new_pair)["frame"] == "late"
+
+
+def test_this_process_sees_its_own_write_at_once(pg_copy, kept_rows, monkeypatch):
     """Without waiting for the notification: here notifications are not even read."""
     from mri3d.db.postgres import _PairRows
 
     url, images = pg_copy
+    with open_store(url, images_dir=images) as store:
+        store.get_pair(1)                                    # the listener is made (its probe needs reading)
     monkeypatch.setattr(_PairRows, "_take_notifications", lambda self: True)
     with open_store(url, images_dir=images) as store:
         row = store.get_pair(1)
@@ -430,7 +482,26 @@ def test_this_process_sees_its_own_write_at_once(pg_copy, monkeypatch):
         assert store.get_pair(1)["left_pose_id"] == pose_id  # no waiting for the notification
 
 
-def test_without_its_listener_a_process_keeps_nothing_and_reads_every_change(pg_copy, monkeypatch):
+def test_a_row_read_inside_a_write_is_never_kept(pg_copy, kept_rows):
+    """Read through the store (not the transaction) inside a write block: it sees the uncommitted pose, but no
+    other request may be given it, and after the rollback nobody sees it."""
+    url, images = pg_copy
+    with open_store(url, images_dir=images) as store, open_store(url, images_dir=images) as other:
+        first = store.get_pair(1)
+        image = store.get_image(first["left_image_id"])
+        with pytest.raises(RuntimeError, match="abandoned"):
+            with store.write() as tx:
+                tx.set_current_pose(image["id"], "imported", np.array(image["T_enu_from_cam"], float),
+                                    np.array(image["pose_covariance"], float), "never", image["lat_deg"],
+                                    image["lon_deg"], image["h_m"])
+                assert store.get_pair(1)["left_pose_id"] != first["left_pose_id"]   # its own uncommitted row
+                assert other.get_pair(1)["left_pose_id"] == first["left_pose_id"]   # not kept for others
+                raise RuntimeError("abandoned")
+        assert store.get_pair(1)["left_pose_id"] == first["left_pose_id"]
+        assert other.get_pair(1)["left_pose_id"] == first["left_pose_id"]
+
+
+def test_without_its_listener_a_process_keeps_nothing_and_reads_every_change(pg_copy, kept_rows, monkeypatch):
     """The listener's session is ended by the server; a change made while it is gone is read, not missed; once a
     new listener is connected (retried at most every RETRY_S) rows are kept again."""
     from mri3d.db.postgres import _PairRows, _pool_for
@@ -447,7 +518,7 @@ def test_without_its_listener_a_process_keeps_nothing_and_reads_every_change(pg_
             assert time.monotonic() < t_end, "the listener's session did not end"
             time.sleep(0.01)
     monkeypatch.setattr(_PairRows, "RETRY_S", 3600.0)        # no new listener for now
-    new_pose = _new_pose_from_another_process(url, images, first["left_image_id"])
+    new_pose = _run(NEW_POSE, url, images, first["left_image_id"])
     with open_store(url, images_dir=images) as store:
         assert store.get_pair(1)["left_pose_id"] == new_pose and _borrowed(store)
         assert pairs._listener is None
@@ -461,31 +532,73 @@ def test_without_its_listener_a_process_keeps_nothing_and_reads_every_change(pg_
         assert store.get_pair(1)["left_pose_id"] == new_pose and not _borrowed(store)
 
 
-def test_a_row_read_while_a_change_arrives_is_not_kept(pg_copy):
+def test_a_listener_that_never_hears_its_probe_is_not_used(pg_copy, kept_rows, monkeypatch):
+    """As behind a pooler that drops notifications, or a read connection on another server: the probe sent
+    through the store's connection does not come back, so nothing is kept."""
+    from mri3d.db.postgres import PostgresStore as Pg
+    from mri3d.db.postgres import _PairRows, _pool_for
+
+    url, images = pg_copy
+    monkeypatch.setattr(_PairRows, "PROBE_TIMEOUT_S", 0.2)
+    monkeypatch.setattr(Pg, "_notify", lambda self, channel, payload: None)   # the probe is lost
+    for _ in range(2):
+        with open_store(url, images_dir=images) as store:
+            assert store.get_pair(1)["id"] == 1 and _borrowed(store)
+    assert _pool_for(url).pairs._listener is None
+
+
+def test_a_row_read_while_a_change_arrives_is_not_kept(pg_copy, kept_rows):
     from mri3d.db.postgres import _pool_for
 
     url, images = pg_copy
-    open_store(url, images_dir=images).close()
-    pairs = _pool_for(url).pairs
+    with open_store(url, images_dir=images) as store:
+        store.get_pair(1)
+        pairs = _pool_for(url).pairs
 
-    def read_while_changed():
-        pairs.forget()   # as a notification taken by another thread during the read
-        return {"id": 1, "seen": "before the change"}
+        def read_while_changed():
+            pairs.forget()   # as a notification taken by another thread during the read
+            return {"id": 7, "seen": "before the change"}
 
-    assert pairs.get(1, read_while_changed)["seen"] == "before the change"
-    assert pairs.get(1, lambda: {"id": 1, "seen": "after"})["seen"] == "after"   # read again, not kept
-    assert pairs.get(1, lambda: {"id": 1, "seen": "not read"})["seen"] == "after"  # now kept
+        assert pairs.get(7, read_while_changed, store._notify)["seen"] == "before the change"
+        assert pairs.get(7, lambda: {"id": 7, "seen": "after"}, store._notify)["seen"] == "after"  # read again
+        assert pairs.get(7, lambda: {"id": 7, "seen": "not read"}, store._notify)["seen"] == "after"  # now kept
 
 
-def test_pair_rows_can_be_switched_off(pg_copy, monkeypatch):
+@pytest.mark.parametrize("setting", [None, "0"])
+def test_only_servers_keep_pair_rows(pg_copy, monkeypatch, setting):
+    """Kept rows are on with MRI3D_PG_PAIR_ROWS=1 (mri3d serve sets it for its workers), off otherwise: a CLI run
+    or a heavy process opens no listener session."""
     from mri3d.db.postgres import _pool_for
 
     url, images = pg_copy
-    release(url)
-    monkeypatch.setenv("MRI3D_PG_PAIR_ROWS", "0")
+    if setting is None:
+        monkeypatch.delenv("MRI3D_PG_PAIR_ROWS", raising=False)
+    else:
+        monkeypatch.setenv("MRI3D_PG_PAIR_ROWS", setting)
     with open_store(url, images_dir=images) as store:
         store.get_pair(1)
     with open_store(url, images_dir=images) as store:
         assert store.get_pair(1)["id"] == 1 and _borrowed(store)
     assert _pool_for(url).pairs is None
-    release(url)
+
+
+def test_the_notifying_tables_are_those_of_the_pair_row():
+    import re
+
+    from mri3d.db.pg_schema import CHANGE_TABLES
+    from mri3d.db.records import PAIR_SQL
+
+    tables = set(re.findall(r"(?:FROM|JOIN)\s+(\w+)", PAIR_SQL))
+    assert tables == set(CHANGE_TABLES)
+
+
+def test_a_migration_applied_notifies(pg_url, tmp_path):
+    from mri3d.db import pg_schema
+
+    from psycopg.rows import dict_row
+
+    with psycopg.connect(pg_url, autocommit=True) as listener, \
+            psycopg.connect(pg_url, autocommit=True, row_factory=dict_row) as conn:
+        listener.execute(f"LISTEN {pg_schema.CHANGE_CHANNEL}")
+        assert pg_schema.migrate(conn, "2026-12-22T00:00:00Z")
+        assert [n.payload for n in listener.notifies(timeout=10, stop_after=1)] == ["migration"]
