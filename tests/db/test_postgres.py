@@ -602,3 +602,50 @@ def test_a_migration_applied_notifies(pg_url, tmp_path):
         listener.execute(f"LISTEN {pg_schema.CHANGE_CHANNEL}")
         assert pg_schema.migrate(conn, "2026-12-22T00:00:00Z")
         assert [n.payload for n in listener.notifies(timeout=10, stop_after=1)] == ["migration"]
+
+
+def test_serve_workers_keep_pair_rows_and_each_sees_a_pose_changed_elsewhere(pg_copy, tmp_path, monkeypatch):
+    """``mri3d serve --workers 2`` on PostgreSQL as a user runs it: each worker keeps pair rows (its own
+    listener session), and after another process moves the left camera every answer, whichever worker gives
+    it, uses the new pose (polled to a deadline, then 30 more requests on fresh connections)."""
+    import http.client
+
+    from tests.api.test_serve_workers import free_port, start_serve, stop_serve, wait_for
+
+    url, images = pg_copy
+    body = json.dumps({"pair_id": 1, "left_px": [420.0, 270.0], "right_px": [368.9065, 270.3104]})
+
+    def measured_enu() -> tuple:
+        conn = http.client.HTTPConnection("127.0.0.1", port, timeout=60)
+        try:
+            conn.request("POST", "/api/v1/measure/point", body=body,
+                         headers={"Content-Type": "application/json", "Connection": "close"})
+            resp = conn.getresponse()
+            answer = json.loads(resp.read())
+        finally:
+            conn.close()
+        assert resp.status == 200, answer
+        return tuple(round(v, 6) for v in answer["position"]["enu_m"])
+
+    def listeners() -> int:
+        with psycopg.connect(url, autocommit=True) as admin:
+            return admin.execute("SELECT count(*) FROM pg_stat_activity WHERE datname = current_database() "
+                                 "AND query LIKE 'LISTEN %%'").fetchone()[0]
+
+    port = free_port()
+    monkeypatch.setenv("MRI3D_IMAGES_DIR", str(images))
+    monkeypatch.delenv("MRI3D_PG_PAIR_ROWS", raising=False)   # serve turns it on for its workers
+    proc = start_serve(["--db", url, "--workers", "2", "--threads", "2", "--heavy-processes", "0"], port,
+                       tmp_path / "serve.log")
+    try:
+        before = {measured_enu() for _ in range(30)}
+        assert len(before) == 1
+        wait_for(lambda: listeners() == 2, "a listener session in each worker")
+        with open_store(url, images_dir=images) as store:
+            left_image = store.get_pair(1)["left_image_id"]
+        _run(NEW_POSE, url, images, left_image)                 # the left camera moves 1 cm east
+        wait_for(lambda: measured_enu() != next(iter(before)), "a worker to use the new pose")
+        after = {measured_enu() for _ in range(30)}
+        assert len(after) == 1 and after != before
+    finally:
+        stop_serve(proc)
