@@ -172,11 +172,13 @@ def sequential(server: Server, calls: list[tuple[str, str, bytes | None]]) -> tu
     return times, statuses
 
 
-def run_clients(server: Server, clients: int, duration_s: float, next_request) -> tuple[float, dict, dict]:
+def run_clients(server: Server, clients: int, duration_s: float, next_request,
+                workers_seen: dict | None = None) -> tuple[float, dict, dict]:
     """``clients`` threads, each with its own kept-alive connection, sending ``next_request(k)()`` -> (name,
     method, path, body, headers) until ``duration_s`` has passed (``next_request(k)`` makes client k's source).
     Returns (elapsed s, {name: [latency s]}, {name: {status: count}}); a connection error counts as the status
-    "connection error" and the client reconnects."""
+    "connection error" and the client reconnects. ``workers_seen``, if given, is filled with {client k: {worker
+    pid (the X-Mri3d-Worker header): answers}}: which worker each kept-alive connection landed on."""
     stop_at = time.perf_counter() + duration_s
     lock = threading.Lock()
     times: dict[str, list[float]] = {}
@@ -187,11 +189,14 @@ def run_clients(server: Server, clients: int, duration_s: float, next_request) -
         conn = server.connect()
         mine: dict[str, list[float]] = {}
         seen: dict[str, dict[str, int]] = {}
+        answered_by: dict[str, int] = {}
         while time.perf_counter() < stop_at:
             name, method, path, body, headers = draw()
             t0 = time.perf_counter()
             try:
-                status = request(conn, method, path, body, headers)[0]
+                status, _, response_headers = request(conn, method, path, body, headers)
+                worker = response_headers.get("X-Mri3d-Worker", "?")
+                answered_by[worker] = answered_by.get(worker, 0) + 1
             except OSError:
                 status = "connection error"
                 conn.close()
@@ -201,6 +206,8 @@ def run_clients(server: Server, clients: int, duration_s: float, next_request) -
             counts[str(status)] = counts.get(str(status), 0) + 1
         conn.close()
         with lock:
+            if workers_seen is not None:
+                workers_seen[k] = answered_by
             for name, t in mine.items():
                 times.setdefault(name, []).extend(t)
             for name, counts in seen.items():

@@ -91,11 +91,24 @@ def run_load(server: Server, clients: int, duration_s: float, seed: int) -> dict
         rng = np.random.default_rng(seed + k)
         return lambda: draw(rng, measure, photo_body)
 
-    elapsed, times, statuses = run_clients(server, clients, duration_s, mix)
+    workers_seen: dict = {}
+    elapsed, times, statuses = run_clients(server, clients, duration_s, mix, workers_seen)
     per = {name: {**percentiles_ms(t), "statuses": statuses[name]} for name, t in sorted(times.items())}
     total = sum(len(t) for t in times.values())
     return {"clients": clients, "duration_s": elapsed, "requests": total, "requests_per_s": total / elapsed,
-            "endpoints": per}
+            "endpoints": per, "clients_by_worker": clients_by_worker(workers_seen),
+            "answers_by_client_and_worker": {str(k): v for k, v in sorted(workers_seen.items())}}
+
+
+def clients_by_worker(workers_seen: dict) -> list[int]:
+    """How many clients each worker answered most of, largest first (e.g. [6, 2]: a worker admits at most
+    --heavy-processes + --heavy-queue heavy requests, so the spread decides how many are refused busy)."""
+    counts: dict[str, int] = {}
+    for answered in workers_seen.values():
+        if answered:
+            main = max(answered, key=answered.get)
+            counts[main] = counts.get(main, 0) + 1
+    return sorted(counts.values(), reverse=True)
 
 
 def main() -> int:
@@ -126,7 +139,7 @@ def main() -> int:
         out["meets_pairs_p99"] = pairs.get("p99") is not None and pairs["p99"] < TARGET_PAIRS_P99_MS
         result["backends"][name] = out
         print(f"[bench] load {name}: {out['requests_per_s']:.0f} req/s; /pairs p50 {pairs.get('p50', 0):.1f} ms, "
-              f"p99 {pairs.get('p99', 0):.1f} ms", file=sys.stderr)
+              f"p99 {pairs.get('p99', 0):.1f} ms; clients by worker {out['clients_by_worker']}", file=sys.stderr)
     result["load_average_after"] = list(__import__("os").getloadavg())
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(result, indent=1))
