@@ -501,12 +501,15 @@ class PostgresStore(_PgReads):
             raise DatabaseError(f"cannot migrate database {self.location}: {_message(exc)}") from exc
         self._pool.migrated = True
 
+    def _check_open(self) -> None:
+        if self.__closed:
+            raise DatabaseError(f"the store of {self.location} is closed")
+
     @property
     def _conn(self):
         """The store's pool connection, borrowed at its first use (a request that finds its pair row kept
         borrows none)."""
-        if self.__closed:
-            raise DatabaseError(f"the store of {self.location} is closed")
+        self._check_open()
         if self.__conn is None:
             try:
                 self.__conn = self._pool.pool.getconn(timeout=self._timeout_s)
@@ -521,20 +524,19 @@ class PostgresStore(_PgReads):
             self._pool.pool.putconn(conn)
 
     def get_pair(self, pair_id: int) -> dict | None:
-        if self.__closed:
-            raise DatabaseError(f"the store of {self.location} is closed")
+        self._check_open()
         in_transaction = self.__conn is not None and self.__conn.info.transaction_status != pq.TransactionStatus.IDLE
         if self._pool.pairs is None or in_transaction:  # a row read inside a write may never be committed
             return _PgReads.get_pair(self, pair_id)
         return self._pool.pairs.get(pair_id, lambda: _PgReads.get_pair(self, pair_id), self._notify)
+
+    get_pair.__doc__ = _Reads.get_pair.__doc__
 
     def _notify(self, channel: str, payload: str) -> None:
         try:
             self._conn.execute("SELECT pg_notify(%s, %s)", [channel, payload])
         except psycopg.Error as exc:
             raise DatabaseError(_message(exc)) from exc
-
-    get_pair.__doc__ = _Reads.get_pair.__doc__
 
     def __enter__(self) -> "PostgresStore":
         return self

@@ -69,9 +69,15 @@ def _pack(idx: np.ndarray) -> np.ndarray:
     """Pack (N, k) integer indices (|i| < 2**20) into one int64 per row."""
     if idx.size:
         _check_index_range(idx.min(), idx.max())
-    key = np.zeros(len(idx), dtype=np.int64)
-    for j in range(idx.shape[1]):
-        key = (key << _BITS) | (idx[:, j].astype(np.int64) + _HALF)
+    return _pack_rows(idx.T)
+
+
+def _pack_rows(rows: np.ndarray) -> np.ndarray:
+    """:func:`_pack` of (k, N) integer indices already known to be in range (one row per axis)."""
+    key = rows[0].astype(np.int64) + _HALF
+    for row in rows[1:]:
+        key <<= _BITS
+        key |= row.astype(np.int64, copy=False) + _HALF
     return key
 
 
@@ -316,14 +322,6 @@ def _cell_voxels(cells: np.ndarray, lo: np.ndarray, extent: np.ndarray) -> np.nd
     y += lo[1]
     z += lo[2]
     return np.stack([x, y, z])
-
-
-def _pack_rows(voxel: np.ndarray) -> np.ndarray:
-    """:func:`_pack` of (3, m) int64 voxel indices already known to be in range (one row each)."""
-    key = (voxel[0] + _HALF) << (2 * _BITS)
-    key |= (voxel[1] + _HALF) << _BITS
-    key |= voxel[2] + _HALF
-    return key
 
 
 def _sums_in_one_bincount(slot: np.ndarray, columns: list, bits: int, m: int) -> list[np.ndarray]:
