@@ -20,6 +20,7 @@ falls in never depends on which chunk came first; rasters run north -> south.
 
 from __future__ import annotations
 
+import mmap
 from functools import lru_cache
 from pathlib import Path
 
@@ -28,6 +29,7 @@ import numpy as np
 from mri3d.errors import InputError
 
 QUANTUM_M = 1e-6  # fixed-point step of the position sums (metres)
+QUANTA_PER_M = 1_000_000  # its inverse, exact: q = rint(p * QUANTA_PER_M) is the correctly rounded um count
 _BITS = 21  # per packed voxel index: |index| < 2**20
 _HALF = 1 << (_BITS - 1)
 _MASK = (1 << _BITS) - 1
@@ -54,7 +56,7 @@ def _as_rgb(rgb, n: int) -> np.ndarray:
 
 def _fixed(values: np.ndarray) -> np.ndarray:
     """int64 micrometres; refuse values whose fixed-point form would overflow."""
-    q = np.rint(values / QUANTUM_M)
+    q = np.rint(values * QUANTA_PER_M)
     if q.size and np.abs(q).max() > 2.0**62:
         raise InputError("coordinate too far from the grid origin", "points_enu")
     return q.astype(np.int64)
@@ -74,10 +76,11 @@ def _pack(idx: np.ndarray) -> np.ndarray:
 
 def _pack_rows(rows: np.ndarray) -> np.ndarray:
     """:func:`_pack` of (k, N) integer indices already known to be in range (one row per axis)."""
-    key = rows[0].astype(np.int64) + _HALF
+    key = np.add(rows[0], _HALF, dtype=np.int64)
     for row in rows[1:]:
         key <<= _BITS
-        key |= row.astype(np.int64, copy=False) + _HALF
+        key += row         # row + _HALF is in [0, 2**_BITS): adding it fills the low bits the shift cleared
+        key += _HALF
     return key
 
 
@@ -97,29 +100,97 @@ waits until the held rows outnumber the merged ones, so a long drive is merged O
 CHUNK_POINTS = 1 << 20
 """Points a :class:`VoxelGrid` reduces at a time (bounded memory whatever one ``add`` is given)."""
 
+BLOCK_POINTS = 1 << 15
+"""Points a chunk's elementwise steps take at a time, so that their intermediate rows stay in the processor's
+cache (a (3, 32k) float64 block is 0.8 MB); the chunk-wide arrays are then written once, not once a step."""
+
 DENSE_CELLS_PER_POINT = 16
 """A chunk whose bounding box has at most this many voxels per point is reduced with counting (bincount);
 a sparser one by sorting its keys."""
 
 
-def _run_sums(values: np.ndarray, starts: np.ndarray) -> np.ndarray:
+def _run_sums(values: np.ndarray, starts: np.ndarray, out: np.ndarray | None = None, overwrite: bool = False,
+              ends: np.ndarray | None = None, work: np.ndarray | None = None) -> np.ndarray:
     """int64 sums of the runs of ``values`` (int64) that begin at ``starts`` (ascending, from 0), as
     ``np.add.reduceat`` gives them: differences of the running sum, exact because int64 arithmetic wraps modulo
-    2**64 and each run's own sum fits in int64 (twice as fast as reduceat when most runs are one or two long)."""
-    running = np.cumsum(values)
-    ends = np.empty_like(starts)
-    ends[:-1] = starts[1:] - 1
-    ends[-1] = len(values) - 1
-    out = running[ends]
-    out[1:] -= running[ends[:-1]]
+    2**64 and each run's own sum fits in int64 (twice as fast as reduceat when most runs are one or two long).
+    ``overwrite`` lets the running sum take the place of ``values``; ``out`` (len(starts),) receives the sums;
+    ``ends`` is :func:`_run_ends` of the runs, if the caller has it; ``work`` (>= len(starts),) int64, if given,
+    is overwritten."""
+    running = np.cumsum(values, out=values if overwrite else None)
+    ends = _run_ends(starts, len(values)) if ends is None else ends
+    at_ends = np.take(running, ends, out=None if work is None else work[:len(ends)], mode="clip")   # in range
+    out = np.empty_like(at_ends) if out is None else out
+    out[0] = at_ends[0]
+    np.subtract(at_ends[1:], at_ends[:-1], out=out[1:])
     return out
 
 
-def _sorted_groups(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(stable sort order, unique keys ascending, start of each key's run in the sorted order) of ``keys``."""
+def _run_ends(starts: np.ndarray, n: int) -> np.ndarray:
+    """The last index of each run of ``n`` values whose runs begin at ``starts``."""
+    ends = np.empty_like(starts)
+    ends[:-1] = starts[1:] - 1
+    ends[-1] = n - 1
+    return ends
+
+
+class _Scratch:
+    """Work memory kept from one chunk to the next: named byte buffers, grown when a chunk needs more.
+
+    Fresh memory costs its page faults on first touch; on the 2-core VM the condense is measured on, they cost
+    about as much as the arithmetic. So each chunk writes into the same memory, and a merge of the per-chunk
+    sums borrows the same buffers (under the same names) for its own work rows: nothing else is in them then."""
+
+    def __init__(self):
+        self._buffers: dict[str, np.ndarray] = {}
+
+    def get(self, name: str, shape, dtype) -> np.ndarray:
+        """A C-contiguous array of ``shape`` and ``dtype`` (contents undefined) over buffer ``name``."""
+        dtype = np.dtype(dtype)
+        nbytes = int(np.prod(shape)) * dtype.itemsize
+        held = self._buffers.get(name)
+        if held is None or held.nbytes < nbytes:
+            held = self._buffers[name] = _empty(max(nbytes, 8), np.uint8)
+        return held[:nbytes].view(dtype).reshape(shape)
+
+    def arange(self, m: int) -> np.ndarray:
+        """0, 1, ..., m - 1 (intp; read only by the caller), built once for the largest m asked."""
+        held = self._buffers.get("arange")
+        if held is None or len(held) < m:
+            held = self._buffers["arange"] = np.arange(max(m, 2 * len(held) if held is not None else m))
+        return held[:m]
+
+
+_HUGE_PAGE = 2 << 20
+
+
+def _empty(shape, dtype) -> np.ndarray:
+    """``np.empty(shape, dtype)``, but from 4 MB on in its own anonymous mapping marked for transparent huge
+    pages where the system has them (Linux). glibc serves arrays up to 32 MB from its heap, in 4 KB pages it
+    hands back and faults in again as arrays come and go; 2 MB pages fault 512 times less often."""
+    dtype = np.dtype(dtype)
+    size = int(np.prod(shape))
+    nbytes = size * dtype.itemsize
+    if nbytes < (4 << 20) or not hasattr(mmap, "MADV_HUGEPAGE"):
+        return np.empty(shape, dtype)
+    region = mmap.mmap(-1, nbytes + _HUGE_PAGE, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS)
+    region.madvise(mmap.MADV_HUGEPAGE)
+    whole = np.frombuffer(region, dtype=np.uint8)
+    skip = -whole.ctypes.data % _HUGE_PAGE            # start on a huge page's edge
+    return whole[skip:skip + nbytes].view(dtype).reshape(shape)
+
+
+def _sorted_groups(keys: np.ndarray, work: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(stable sort order, unique keys ascending, start of each key's run in the sorted order) of ``keys``;
+    ``work`` (len(keys),) int64, if given, is overwritten."""
     order = np.argsort(keys, kind="stable")
-    ordered = keys[order]
-    starts = np.flatnonzero(np.r_[True, ordered[1:] != ordered[:-1]]) if len(keys) else np.zeros(0, np.int64)
+    if not len(keys):
+        return order, keys, np.zeros(0, np.intp)
+    ordered = np.take(keys, order, out=work, mode="clip")               # order is a permutation: in range
+    new_run = np.empty(len(keys), np.bool_)
+    new_run[0] = True
+    np.not_equal(ordered[1:], ordered[:-1], out=new_run[1:])
+    starts = np.flatnonzero(new_run)
     return order, ordered[starts], starts
 
 
@@ -131,7 +202,8 @@ class _SparseSums:
     minima and maxima do not depend on the order, so neither does the result.
     """
 
-    def __init__(self, n_sum: int, n_ext: int = 0):
+    def __init__(self, n_sum: int, n_ext: int = 0, scratch: _Scratch | None = None):
+        self._scratch = _Scratch() if scratch is None else scratch   # work rows of a merge
         self._keys = np.zeros(0, dtype=np.int64)
         self._columns = np.zeros((n_sum + 2 * n_ext, 0), dtype=np.int64)   # sums; then minima, maxima as
         self._n_sum, self._n_ext = n_sum, n_ext                              # float64 bits, one row each
@@ -149,16 +221,22 @@ class _SparseSums:
     def _merge(self) -> None:
         if not self._held:
             return
-        order, keys, starts = _sorted_groups(np.concatenate([self._keys, *(h[0] for h in self._held)]))
-        merged = np.empty((len(self._columns), len(starts)), dtype=np.int64)
+        rows, work = len(self._keys) + self._held_rows, self._scratch
+        all_keys = np.concatenate([self._keys, *(h[0] for h in self._held)], out=work.get("residual", rows, np.int64))
+        order, keys, starts = _sorted_groups(all_keys, work.get("idx", rows, np.int64))
+        merged = _empty((len(self._columns), len(starts)), np.int64)
         n, e = self._n_sum, self._n_ext
+        row, gathered = work.get("residual", rows, np.int64), work.get("idx", rows, np.int64)   # reused row by row
+        ends = _run_ends(starts, rows) if len(starts) else starts
         for j in range(n):   # one contiguous row at a time: gathers and reductions stay in cache-friendly order
-            row = np.concatenate([self._columns[j], *(h[1][j] for h in self._held)])
-            merged[j] = _run_sums(np.take(row, order), starts) if len(starts) else row   # int64: exact
+            np.concatenate([self._columns[j], *(h[1][j] for h in self._held)], out=row)
+            if len(starts):
+                np.take(row, order, out=gathered, mode="clip")            # order is a permutation: in range
+                _run_sums(gathered, starts, out=merged[j], overwrite=True, ends=ends, work=row)   # int64: exact
         for j in range(e):
             for k, reduce in ((n + j, np.minimum), (n + e + j, np.maximum)):
-                row = np.concatenate([self._columns[k].view(np.float64), *(h[2][j] for h in self._held)])
-                merged[k] = (reduce.reduceat(np.take(row, order), starts) if len(starts) else row).view(np.int64)
+                values = np.concatenate([self._columns[k].view(np.float64), *(h[2][j] for h in self._held)])
+                merged[k] = (reduce.reduceat(np.take(values, order), starts) if len(starts) else values).view(np.int64)
         self._keys, self._columns = keys, merged
         self._held, self._held_rows = [], 0
 
@@ -187,7 +265,7 @@ class _SparseSums:
 class VoxelGrid:
     """Per voxel (cube of ``voxel_m``): mean position (e, n, z), mean colour and count.
 
-    A point's voxel is ``floor(q / voxel_q)`` per axis, where ``q = rint((p - origin) / QUANTUM_M)`` is the
+    A point's voxel is ``floor(q / voxel_q)`` per axis, where ``q = rint((p - origin) * 10**6)`` is the
     position in whole micrometres that is summed and ``voxel_q = rint(voxel_m / QUANTUM_M)``: membership and
     sums use the same rounded position (the voxel edge is ``voxel_m`` to 1 um; a point within 0.5 um of an
     edge goes by its rounded position). Voxel edges lie on multiples of ``voxel_m`` from ``origin_enu``
@@ -210,7 +288,8 @@ class VoxelGrid:
         if not np.all(np.isfinite(self.origin_enu)):
             raise InputError("must be finite numbers", "origin_enu")
         # columns: count, sum of (e, n, z) - origin in um, sum of r, g, b
-        self._acc = _SparseSums(7)
+        self._scratch = _Scratch()   # about 80 bytes a point of one chunk, kept while the grid lives
+        self._acc = _SparseSums(7, scratch=self._scratch)
 
     def add(self, points_enu: np.ndarray, rgb: np.ndarray) -> None:
         """Add (N, 3) ENU points (m) with their (N, 3) uint8 colours; refused whole if any is not finite."""
@@ -232,47 +311,83 @@ class VoxelGrid:
         n = len(p)
         if not n:
             return np.zeros(0, np.int64), np.zeros((7, 0), np.int64)
-        q = np.empty((3, n))                                              # one contiguous row per axis
-        if np.any(self.origin_enu):
-            np.subtract(p.T, self.origin_enu[:, None], out=q)
-            q /= QUANTUM_M
-        else:
-            np.divide(p.T, QUANTUM_M, out=q)
-        np.rint(q, out=q)                                                 # whole um from the origin
-        idx = np.divide(q, self.voxel_q)
-        np.floor(idx, out=idx)                                            # voxel index (whole numbers)
-        lo, hi = idx.min(axis=1), idx.max(axis=1)
+        work = self._scratch
+        idx, residual, lo, hi = self._voxel_indices(p, work)
         if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):    # NaN and inf reach the extremes
             raise InputError("must be finite numbers", "points_enu")
         _check_index_range(lo, hi)   # and so |q| < 2**20 * voxel_q <= 2**50: every number here is exact
-        residual = np.multiply(idx, self.voxel_q)
-        np.subtract(q, residual, out=residual)                            # um above the voxel's edge
         lo, extent = lo.astype(np.int64), (hi - lo).astype(np.int64) + 1
         cells = int(extent[0]) * int(extent[1]) * int(extent[2])
         if cells > DENSE_CELLS_PER_POINT * n:
-            order, keys, starts = _sorted_groups(_pack(idx.T.astype(np.int64)))
-            sums = np.empty((7, len(starts)), dtype=np.int64)
-            sums[0] = np.diff(np.r_[starts, n])
-            for j in range(3):
-                sums[1 + j] = _run_sums(np.take(q[j].astype(np.int64), order), starts)
-                sums[4 + j] = _run_sums(np.take(c[:, j].astype(np.int64), order), starts)
-            return keys, sums
-        linear = _linear_cells(idx, lo, extent)
-        count = np.bincount(linear, minlength=cells)
-        occupied = np.flatnonzero(count > 0)    # ascending: ascending keys too (on bools: 7x faster than on ints)
+            return self._reduce_by_sorting(idx, residual, c)
+        linear = _linear_cells(idx, lo, extent, work.get("linear", n, np.intp), work.get("block", BLOCK_POINTS, float))
+        seen = work.get("seen", cells, np.bool_)
+        seen.fill(False)
+        seen[linear] = True
+        occupied = np.flatnonzero(seen)         # ascending: ascending keys too (on bools: 7x faster than on ints)
         m = len(occupied)
-        compact = np.empty(cells, dtype=np.int32 if m < 2 ** 31 else np.int64)
-        compact[occupied] = np.arange(m)
-        slot = compact[linear]
-        voxel = _cell_voxels(occupied, lo, extent)
-        sums = np.empty((7, m), dtype=np.int64)
-        sums[0] = count[occupied]
-        most = int(sums[0].max())
-        _residual_sums(slot, residual, m, most * self.voxel_q, sums[1:4])
+        compact = work.get("compact", cells, np.intp)     # intp: np.bincount would copy any other index type
+        compact[occupied] = work.arange(m)
+        slot = np.take(compact, linear, out=work.get("slot", n, np.intp), mode="clip")   # linear < cells
+        voxel = _cell_voxels(occupied, lo, extent, work.get("voxel", (3, m), np.int64))
+        sums = _empty((7, m), np.int64)   # kept until the merge
+        weights = work.get("weights", n, np.float64)
+        _count_and_residual_sums(slot, residual, m, self.voxel_q, sums[:4], weights)
+        edge = work.get("edge", m, np.int64)
         for j in range(3):  # then each voxel's edge back: whole micrometres from the origin
-            sums[1 + j] += sums[0] * (voxel[j] * self.voxel_q)
-        _colour_sums(slot, c, m, most, sums[4:7])
+            np.multiply(voxel[j], self.voxel_q, out=edge)
+            edge *= sums[0]
+            sums[1 + j] += edge
+        _colour_sums(slot, c, m, int(sums[0].max()), sums[4:7], weights)
         return _pack_rows(voxel), sums
+
+    def _voxel_indices(self, p: np.ndarray, work: _Scratch) -> tuple[np.ndarray, ...]:
+        """(3, n) voxel indices and (3, n) micrometres above the voxel's edge (float64, whole numbers) of the
+        (n, 3) ENU points ``p``, and the (3,) least and greatest index, NaN if any point is NaN.
+
+        ``q = rint((p - origin) * 10**6)``, index ``floor(q / voxel_q)``, residual ``q - index * voxel_q``,
+        :data:`BLOCK_POINTS` points at a time: q stays in the cache and is never written out whole.
+        """
+        n = len(p)
+        idx, residual = work.get("idx", (3, n), np.float64), work.get("residual", (3, n), np.float64)
+        q_block = work.get("q_block", (3, BLOCK_POINTS), np.float64)
+        lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
+        shift = self.origin_enu[:, None] if np.any(self.origin_enu) else None
+        with np.errstate(invalid="ignore"):    # inf - inf: refused by the caller, from lo and hi
+            for start in range(0, n, BLOCK_POINTS):
+                block = slice(start, start + BLOCK_POINTS)
+                k = len(p[block])
+                self._block_indices(p[block], shift, q_block[:, :k], idx[:, block], residual[:, block], lo, hi)
+        return idx, residual, lo, hi
+
+    def _block_indices(self, p, shift, q, idx, residual, lo, hi) -> None:
+        """:meth:`_voxel_indices` of one block: the (k, 3) points ``p`` into the (3, k) columns ``idx`` and
+        ``residual``; ``q`` (3, k) is overwritten, ``lo`` and ``hi`` take in the block's extremes."""
+        if shift is None:
+            np.multiply(p.T, QUANTA_PER_M, out=q)
+        else:
+            np.subtract(p.T, shift, out=q)
+            q *= QUANTA_PER_M
+        np.rint(q, out=q)                                                 # whole um from the origin
+        np.divide(q, self.voxel_q, out=idx)
+        np.floor(idx, out=idx)                                            # voxel index (whole numbers)
+        np.minimum(lo, idx.min(axis=1), out=lo)                           # (minimum, not fmin: NaN stays)
+        np.maximum(hi, idx.max(axis=1), out=hi)
+        np.multiply(idx, self.voxel_q, out=residual)
+        np.subtract(q, residual, out=residual)                            # um above the voxel's edge
+
+    def _reduce_by_sorting(self, idx: np.ndarray, residual: np.ndarray, c: np.ndarray):
+        """:meth:`_reduce` for a chunk whose bounding box is too sparse to count in."""
+        order, keys, starts = _sorted_groups(_pack(idx.T.astype(np.int64)))
+        n = idx.shape[1]
+        sums = np.empty((7, len(starts)), dtype=np.int64)
+        sums[0] = np.diff(np.r_[starts, n])
+        for j in range(3):
+            q = np.multiply(idx[j], self.voxel_q).astype(np.int64)
+            q += residual[j].astype(np.int64)                               # whole um from the origin
+            sums[1 + j] = _run_sums(np.take(q, order), starts)
+            sums[4 + j] = _run_sums(np.take(c[:, j].astype(np.int64), order), starts)
+        return keys, sums
 
     def __len__(self) -> int:
         return len(self._acc.keys)
@@ -281,90 +396,128 @@ class VoxelGrid:
         """(M, 3) mean ENU positions, (M, 3) uint8 mean colours, (M,) int64 counts; voxel-key order."""
         rows = self._acc.sums.T                            # (7, M): one contiguous row per sum
         count = rows[0]
-        pos = np.empty((len(count), 3))
-        for j in range(3):
-            np.divide(rows[1 + j], count, out=pos[:, j])
-        pos *= QUANTUM_M
-        pos += self.origin_enu
-        # round half up: floor((2 sum + count) / (2 count)); float64 gives the integer quotient exactly (both
-        # are whole numbers below 2**53 and a quotient that is not whole is >= 1 / (2 count) from the next one)
-        twice, mean = np.multiply(count, 2.0), np.empty(len(count))
-        rgb = np.empty((len(count), 3), dtype=np.uint8)
-        for j in range(3):
-            np.multiply(rows[4 + j], 2.0, out=mean)
-            mean += count
-            mean /= twice
-            rgb[:, j] = np.floor(mean, out=mean)
+        pos, rgb = np.empty((len(count), 3)), np.empty((len(count), 3), dtype=np.uint8)
+        work = self._scratch.get("q_block", (3, BLOCK_POINTS), np.float64)
+        for start in range(0, len(count), BLOCK_POINTS):  # a block at a time: the work rows stay in cache
+            block = slice(start, start + BLOCK_POINTS)
+            n = count[block]
+            mean = work[:, :len(n)]
+            np.divide(rows[1:4, block], n, out=mean)
+            mean *= QUANTUM_M
+            mean += self.origin_enu[:, None]
+            pos[block] = mean.T
+            # round half up: floor((2 sum + count) / (2 count)); float64 gives the integer quotient exactly (both
+            # are whole numbers below 2**53 and a quotient that is not whole is >= 1 / (2 count) from the next one)
+            np.multiply(rows[4:7, block], 2.0, out=mean)
+            mean += n
+            mean /= np.multiply(n, 2.0)
+            rgb[block] = np.floor(mean, out=mean).T
         return pos, rgb, count.copy()
 
 
-def _linear_cells(idx: np.ndarray, lo: np.ndarray, extent: np.ndarray) -> np.ndarray:
-    """int64 row-major cell number in the box from ``lo`` (int64, 3) of ``extent`` cells of each (3, n) float
-    voxel index (whole numbers): ((i - lo_0) * extent_1 + j - lo_1) * extent_2 + k - lo_2, with the corner's own
-    number taken off at the end (float64 stays exact: every term is a whole number below 2**53)."""
+def _linear_cells(idx: np.ndarray, lo: np.ndarray, extent: np.ndarray, out: np.ndarray,
+                  block: np.ndarray) -> np.ndarray:
+    """``out`` (n,) intp: the row-major cell number in the box from ``lo`` (int64, 3) of ``extent`` cells of
+    each (3, n) float voxel index (whole numbers): ((i - lo_0) * extent_1 + j - lo_1) * extent_2 + k - lo_2,
+    with the corner's own number taken off at the end (float64 stays exact: every term is a whole number below
+    2**53). Computed ``len(block)`` points at a time in ``block`` (float64, overwritten)."""
     corner = float((lo[0] * extent[1] + lo[1]) * extent[2] + lo[2])
-    linear = np.multiply(idx[0], float(extent[1]))
-    linear += idx[1]
-    linear *= float(extent[2])
-    linear += idx[2]
-    linear -= corner
-    return linear.astype(np.int64)
+    for start in range(0, idx.shape[1], len(block)):
+        stop = min(start + len(block), idx.shape[1])
+        work = block[:stop - start]
+        np.multiply(idx[0, start:stop], float(extent[1]), out=work)
+        work += idx[1, start:stop]
+        work *= float(extent[2])
+        work += idx[2, start:stop]
+        work -= corner
+        np.copyto(out[start:stop], work, casting="unsafe")
+    return out
 
 
-def _cell_voxels(cells: np.ndarray, lo: np.ndarray, extent: np.ndarray) -> np.ndarray:
-    """(3, m) int64 voxel indices of the row-major cell numbers ``cells`` of the box from ``lo``."""
-    plane = int(extent[1]) * int(extent[2])
-    x = cells // plane
-    rest = cells - x * plane
-    y = rest // int(extent[2])
-    z = rest - y * int(extent[2])
-    x += lo[0]
-    y += lo[1]
-    z += lo[2]
-    return np.stack([x, y, z])
+def _cell_voxels(cells: np.ndarray, lo: np.ndarray, extent: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """``out`` (3, m) int64: the voxel indices of the row-major cell numbers ``cells`` of the box from ``lo``."""
+    x, y, z = out
+    np.divmod(cells, int(extent[1]) * int(extent[2]), out=(x, z))   # z: the cell within its plane
+    np.divmod(z, int(extent[2]), out=(y, z))
+    out += lo[:, None]
+    return out
 
 
-def _sums_in_one_bincount(slot: np.ndarray, columns: list, bits: int, m: int) -> list[np.ndarray]:
-    """Per-slot int64 sums of whole-number ``columns`` (each (n,)) from one float64 bincount of
-    ``columns[0] + columns[1] * 2**bits + ...``: exact when every slot's sum of every column is below
-    ``2**bits`` and ``len(columns) * bits <= 52``, so that the packed sums stay below 2**53 and split back."""
+def _sums_in_one_bincount(slot: np.ndarray, columns: list, bits: int, m: int, out: np.ndarray,
+                          weights: np.ndarray) -> None:
+    """Per-slot int64 sums of whole-number ``columns`` (each (n,)) into the rows of ``out`` (len(columns), m),
+    from one float64 bincount of ``columns[0] + columns[1] * 2**bits + ...``: exact when every slot's sum of
+    every column is below ``2**bits`` and ``len(columns) * bits <= 52``, so that the packed sums stay below
+    2**53 and split back. ``weights`` (n,) float64 is overwritten, :data:`BLOCK_POINTS` at a time (in cache)."""
     scale = float(1 << bits)
-    weights = np.multiply(columns[-1], scale, dtype=np.float64)
-    for column in columns[-2:0:-1]:
-        weights += column
-        weights *= scale
-    weights += columns[0]
-    packed = np.bincount(slot, weights=weights, minlength=m).astype(np.int64)
-    low = (1 << bits) - 1
-    return [(packed >> (bits * k)) & low for k in range(len(columns) - 1)] + [packed >> (bits * (len(columns) - 1))]
+    for start in range(0, len(slot), BLOCK_POINTS):
+        part = slice(start, start + BLOCK_POINTS)
+        w = weights[part]
+        np.multiply(columns[-1][part], scale, dtype=np.float64, out=w)
+        for column in columns[-2:0:-1]:
+            w += column[part]
+            w *= scale
+        w += columns[0][part]
+    _split_packed(np.bincount(slot, weights=weights, minlength=m), bits, out)
 
 
-def _residual_sums(slot: np.ndarray, residual: np.ndarray, m: int, bound: int, out: np.ndarray) -> None:
-    """Per-slot sums of the (3, n) whole-micrometre residuals (each in [0, voxel_q)) into ``out`` (3, m) int64.
+def _split_packed(packed: np.ndarray, bits: int, out) -> None:
+    """The k rows of ``out`` ((m,) int64 each): the k fields of ``bits`` bits of the float64 whole numbers
+    ``packed``, lowest first (the last field takes all the bits above)."""
+    high = out[-1]
+    np.copyto(high, packed, casting="unsafe")
+    for k in range(len(out) - 1):
+        np.right_shift(high, bits * k, out=out[k])
+        out[k] &= (1 << bits) - 1
+    high >>= bits * (len(out) - 1)
 
-    float64 bincounts of whole numbers whose sums stay below 2**53 are exact. East and north share one when
-    every sum is below 2**26 (``bound``: the largest count of a slot times voxel_q, 671 points of a 10 cm voxel).
+
+_COUNT_BITS = 32
+"""The count shares the up residuals' bincount, above their sum's 32 bits (a chunk's count of points, below
+2**21, then keeps the packed sum below 2**53)."""
+
+
+def _count_and_residual_sums(slot: np.ndarray, residual: np.ndarray, m: int, voxel_q: int, out: np.ndarray,
+                             weights: np.ndarray) -> None:
+    """Per-slot point count and sums of the (3, n) whole-micrometre residuals (each in [0, voxel_q)) into
+    ``out`` (4, m) int64: count, east, north, up.
+
+    float64 bincounts of whole numbers whose sums stay below 2**53 are exact. The up residuals carry the count:
+    one bincount of ``residual_up + 2**32`` splits into count and up sum while every up sum is below 2**32. The
+    split can only overstate a count (a carry adds to it), so a split count ``c`` with ``c * voxel_q < 2**32``
+    proves the split exact; otherwise count and up are summed apart. East and north share one bincount when
+    every sum is below 2**26 (the largest count times voxel_q: 671 points of a 10 cm voxel).
     """
-    if bound < (1 << 26):
-        out[0], out[1] = _sums_in_one_bincount(slot, [residual[0], residual[1]], 26, m)
+    n = len(slot)
+    if n < (1 << (53 - _COUNT_BITS)):
+        for start in range(0, n, BLOCK_POINTS):
+            part = slice(start, start + BLOCK_POINTS)
+            np.add(residual[2, part], float(1 << _COUNT_BITS), out=weights[part])
+        _split_packed(np.bincount(slot, weights=weights, minlength=m), _COUNT_BITS, [out[3], out[0]])
+    split_ok = n < (1 << (53 - _COUNT_BITS)) and int(out[0].max()) * voxel_q < (1 << _COUNT_BITS)
+    if not split_ok:
+        out[0] = np.bincount(slot, minlength=m)
+        out[3] = np.bincount(slot, weights=residual[2], minlength=m)
+    if int(out[0].max()) * voxel_q < (1 << 26):
+        _sums_in_one_bincount(slot, [residual[0], residual[1]], 26, m, out[1:3], weights)
     else:
-        out[0] = np.bincount(slot, weights=residual[0], minlength=m)
-        out[1] = np.bincount(slot, weights=residual[1], minlength=m)
-    out[2] = np.bincount(slot, weights=residual[2], minlength=m)
+        out[1] = np.bincount(slot, weights=residual[0], minlength=m)
+        out[2] = np.bincount(slot, weights=residual[1], minlength=m)
 
 
-def _colour_sums(slot: np.ndarray, c: np.ndarray, m: int, most: int, out: np.ndarray) -> None:
+def _colour_sums(slot: np.ndarray, c: np.ndarray, m: int, most: int, out: np.ndarray,
+                 weights: np.ndarray) -> None:
     """Per-slot sums of the uint8 colours ``c`` (n, 3) into ``out`` (3, m) int64.
 
     All three share one float64 bincount below 2**17 / 256 = 512 points in a slot (``most``, the largest count
     of a slot: every sum then fits in 17 bits); red and green share one below 2**26 / 256 points (26 bits each)
-    and blue has its own; beyond that each colour has its own.
+    and blue has its own; beyond that each colour has its own (``weights`` (n,) float64 is a work array).
     """
     if most < (1 << 17) // 256:
-        out[0], out[1], out[2] = _sums_in_one_bincount(slot, [c[:, 0], c[:, 1], c[:, 2]], 17, m)
+        _sums_in_one_bincount(slot, [c[:, 0], c[:, 1], c[:, 2]], 17, m, out, weights)
         return
     if most < (1 << 26) // 256:
-        out[0], out[1] = _sums_in_one_bincount(slot, [c[:, 0], c[:, 1]], 26, m)
+        _sums_in_one_bincount(slot, [c[:, 0], c[:, 1]], 26, m, out[0:2], weights)
     else:
         out[0] = np.bincount(slot, weights=c[:, 0], minlength=m)
         out[1] = np.bincount(slot, weights=c[:, 1], minlength=m)

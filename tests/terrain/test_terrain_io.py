@@ -299,7 +299,7 @@ def test_voxel_grid_counting_and_sorting_paths_agree_bit_for_bit(monkeypatch):
     for other in results[1:]:
         for x, y in zip(results[0], other):
             assert x.dtype == y.dtype and np.array_equal(x, y)
-    q = np.rint((p - (1.5, -2.0, 0.7)) / 1e-6).astype(np.int64)
+    q = np.rint((p - (1.5, -2.0, 0.7)) * 1e6).astype(np.int64)
     keys, inverse, counts = np.unique(q // 250000, axis=0, return_inverse=True, return_counts=True)
     sums = np.zeros((len(keys), 3), np.int64)
     np.add.at(sums, inverse.ravel(), q)
@@ -311,8 +311,9 @@ def test_voxel_grid_counting_and_sorting_paths_agree_bit_for_bit(monkeypatch):
 def test_voxel_sums_exact_however_many_points_one_voxel_holds():
     """The sums share float64 bincounts while they fit: the three colours below 512 points in a voxel (17 bits
     each), red and green below 2**18 (26 bits each), east and north residuals below 671 points of a 10 cm voxel
-    (26 bits). 300, 1000 and 300,000 points in one voxel take each way; every way the mean colour is the integer
-    mean rounded half up and the mean position the integer mean of the micrometre positions."""
+    (26 bits), the count with the up residuals below 42,950 points (the up sum in 32 bits). 300, 1000 and
+    300,000 points in one voxel take each way; every way the mean colour is the integer mean rounded half up and
+    the mean position the integer mean of the micrometre positions."""
     rng = np.random.default_rng(4)
     for n in (300, 1000, 300_000):
         p = rng.uniform(0.0, 0.099, (n, 3))
@@ -323,8 +324,50 @@ def test_voxel_sums_exact_however_many_points_one_voxel_holds():
         sums = c.astype(np.int64).sum(axis=0)
         assert count.tolist() == [n]
         assert rgb[0].tolist() == ((2 * sums + n) // (2 * n)).tolist()
-        q = np.rint(p / 1e-6).astype(np.int64).sum(axis=0)
+        q = np.rint(p * 1e6).astype(np.int64).sum(axis=0)
         np.testing.assert_array_equal(pos[0], q / n * 1e-6)
+
+
+def test_voxel_grid_in_huge_page_memory_equals_a_plain_reference(monkeypatch):
+    """Chunks of 400,000 points put the work arrays, the held sums and the merge's rows in their own huge-page
+    mappings (4 MB and more): the voxels, counts, mean positions and colours must still equal a plain np.unique
+    reference, with the merge reusing the chunks' work memory between adds."""
+    from mri3d.terrain import grid
+
+    monkeypatch.setattr(grid, "CHUNK_POINTS", 400_000)
+    monkeypatch.setattr(grid, "MERGE_MIN_ROWS", 300_000)
+    rng = np.random.default_rng(12)
+    p = rng.uniform((-30.0, -10.0, -2.0), (30.0, 10.0, 1.0), (1_000_000, 3))
+    c = rng.integers(0, 256, (len(p), 3), dtype=np.uint8)
+    g = VoxelGrid(0.2, origin_enu=(0.05, -0.3, 0.0))
+    g.add(p[:900_000], c[:900_000])
+    g.add(p[900_000:], c[900_000:])
+    pos, rgb, count = g.points()
+    q = np.rint((p - (0.05, -0.3, 0.0)) * 1e6).astype(np.int64)
+    keys, inverse, counts = np.unique(q // 200_000, axis=0, return_inverse=True, return_counts=True)
+    inverse = inverse.ravel()
+    sums = np.zeros((len(keys), 3), np.int64)
+    np.add.at(sums, inverse, q)
+    colour = np.zeros((len(keys), 3), np.int64)
+    np.add.at(colour, inverse, c.astype(np.int64))
+    assert np.array_equal(count, counts)
+    np.testing.assert_array_equal(pos, (0.05, -0.3, 0.0) + sums / counts[:, None] * 1e-6)
+    assert np.array_equal(rgb, (2 * colour + counts[:, None]) // (2 * counts[:, None]))
+
+
+def test_huge_page_arrays_are_aligned_writable_and_apart():
+    from mri3d.terrain.grid import _empty
+
+    a, b = _empty((3, 700_000), np.float64), _empty(5_000_000, np.int32)
+    assert a.shape == (3, 700_000) and a.dtype == np.float64 and a.flags.c_contiguous and a.flags.writeable
+    a[...] = 1.5
+    b[...] = 7
+    assert np.all(a == 1.5) and np.all(b == 7)
+    assert not np.shares_memory(a, b)
+    if hasattr(__import__("mmap"), "MADV_HUGEPAGE"):
+        assert a.ctypes.data % (2 << 20) == 0            # starts on a huge page's edge
+    small = _empty(10, np.int64)
+    assert small.shape == (10,) and small.dtype == np.int64
 
 
 def test_mean_colour_rounds_every_half_up():
