@@ -74,9 +74,10 @@ def _pack(idx: np.ndarray) -> np.ndarray:
     return _pack_rows(idx.T)
 
 
-def _pack_rows(rows: np.ndarray) -> np.ndarray:
-    """:func:`_pack` of (k, N) integer indices already known to be in range (one row per axis)."""
-    key = np.add(rows[0], _HALF, dtype=np.int64)
+def _pack_rows(rows: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """:func:`_pack` of (k, N) integer indices already known to be in range (one row per axis), into ``out``
+    ((N,) int64) if given."""
+    key = np.add(rows[0], _HALF, dtype=np.int64, out=out)
     for row in rows[1:]:
         key <<= _BITS
         key += row         # row + _HALF is in [0, 2**_BITS): adding it fills the low bits the shift cleared
@@ -96,6 +97,10 @@ MERGE_MIN_ROWS = 1 << 22
 """Rows of added data held back before they are merged into the sorted accumulator (amortised: a merge also
 waits until the held rows outnumber the merged ones, so a long drive is merged O(log n) times, not per chunk).
 4 M rows are at most 235 MB held (7 int64 sums a row); 10 M drive points at 10 cm then merge once, at the end."""
+
+RESERVE_ROWS = 2 * MERGE_MIN_ROWS
+"""Rows of address space a store takes at its first row (8 M rows: 512 MB for a voxel grid's 8 int64 rows),
+of which only the pages written become memory."""
 
 CHUNK_POINTS = 1 << 20
 """Points a :class:`VoxelGrid` reduces at a time (bounded memory whatever one ``add`` is given)."""
@@ -195,71 +200,92 @@ def _sorted_groups(keys: np.ndarray, work: np.ndarray | None = None) -> tuple[np
 
 
 class _SparseSums:
-    """Sorted unique int64 keys with per-key int64 sums, float minima and maxima.
+    """Sorted unique int64 keys with per-key int64 sums, float minima and maxima, in one column store.
 
-    Added rows (keys in any order, repeated or not) are held and merged in batches: one stable sort of the
-    merged keys and the new ones (sorted runs: timsort merges them), then a reduction per key. Integer sums,
-    minima and maxima do not depend on the order, so neither does the result.
+    The store is one (1 + columns, capacity) int64 array: row 0 the keys, then the sums, then minima and
+    maxima as float64 bits. Its first ``merged`` places hold sorted unique keys; rows added since (keys in any
+    order, repeated or not) follow them, and are merged in batches: one stable sort of all the keys (sorted runs:
+    timsort merges them), then a reduction per key, written back over the store's own first places. Integer
+    sums, minima and maxima do not depend on the order, so neither does the result.
+
+    The capacity is reserved ahead (:data:`RESERVE_ROWS`; a mapping's untouched pages cost nothing) and doubled
+    when it runs out, so rows are copied in once and merged in place: no array of the whole size is made anew.
     """
 
     def __init__(self, n_sum: int, n_ext: int = 0, scratch: _Scratch | None = None):
         self._scratch = _Scratch() if scratch is None else scratch   # work rows of a merge
-        self._keys = np.zeros(0, dtype=np.int64)
-        self._columns = np.zeros((n_sum + 2 * n_ext, 0), dtype=np.int64)   # sums; then minima, maxima as
-        self._n_sum, self._n_ext = n_sum, n_ext                              # float64 bits, one row each
-        self._held: list[tuple[np.ndarray, np.ndarray, np.ndarray | None]] = []
-        self._held_rows = 0
+        self._n_sum, self._n_ext = n_sum, n_ext
+        self._store = np.zeros((1 + n_sum + 2 * n_ext, 0), dtype=np.int64)
+        self._merged = self._used = 0
 
-    def add(self, keys, sums, ext=None, columns=False) -> None:
-        """Rows to add: int64 ``keys`` (n,), int64 ``sums`` (n, n_sum) (or (n_sum, n) with ``columns``) and
-        float ``ext`` (n, n_ext), each row's own minimum and maximum."""
-        self._held.append((keys, sums if columns else sums.T, None if ext is None else np.asarray(ext, float).T))
-        self._held_rows += len(keys)
-        if self._held_rows > max(len(self._keys), MERGE_MIN_ROWS):
+    def reserve(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Views of ``k`` new rows at the end of the store for the caller to fill: (k,) int64 keys and
+        (columns, k) int64 values (sums, then minima and maxima as float64 bits)."""
+        if self._used + k > self._store.shape[1]:
+            self._grow(self._used + k)
+        start, self._used = self._used, self._used + k
+        return self._store[0, start:self._used], self._store[1:, start:self._used]
+
+    def mark(self) -> int:
+        """The number of rows now, for :meth:`truncate`."""
+        return self._used
+
+    def truncate(self, mark: int) -> None:
+        """Forget the rows reserved since :meth:`mark` gave ``mark`` (no merge may have run since)."""
+        self._used = mark
+
+    def merge_if_due(self) -> None:
+        """Merge once the held rows outnumber the merged ones and :data:`MERGE_MIN_ROWS`."""
+        if self._used - self._merged > max(self._merged, MERGE_MIN_ROWS):
             self._merge()
 
+    def _grow(self, rows: int) -> None:
+        capacity = max(rows, 2 * self._store.shape[1], RESERVE_ROWS)
+        store = _empty((len(self._store), capacity), np.int64)
+        store[:, :self._used] = self._store[:, :self._used]
+        self._store = store
+
     def _merge(self) -> None:
-        if not self._held:
+        rows, work = self._used, self._scratch
+        if rows == self._merged:
             return
-        rows, work = len(self._keys) + self._held_rows, self._scratch
-        all_keys = np.concatenate([self._keys, *(h[0] for h in self._held)], out=work.get("residual", rows, np.int64))
-        order, keys, starts = _sorted_groups(all_keys, work.get("idx", rows, np.int64))
-        merged = _empty((len(self._columns), len(starts)), np.int64)
+        store = self._store
+        order, keys, starts = _sorted_groups(store[0, :rows], work.get("residual", rows, np.int64))
+        m = len(starts)
+        store[0, :m] = keys
+        ends = _run_ends(starts, rows)
+        gathered, at_ends = work.get("idx", rows, np.int64), work.get("residual", m, np.int64)
         n, e = self._n_sum, self._n_ext
-        row, gathered = work.get("residual", rows, np.int64), work.get("idx", rows, np.int64)   # reused row by row
-        ends = _run_ends(starts, rows) if len(starts) else starts
-        for j in range(n):   # one contiguous row at a time: gathers and reductions stay in cache-friendly order
-            np.concatenate([self._columns[j], *(h[1][j] for h in self._held)], out=row)
-            if len(starts):
-                np.take(row, order, out=gathered, mode="clip")            # order is a permutation: in range
-                _run_sums(gathered, starts, out=merged[j], overwrite=True, ends=ends, work=row)   # int64: exact
-        for j in range(e):
-            for k, reduce in ((n + j, np.minimum), (n + e + j, np.maximum)):
-                values = np.concatenate([self._columns[k].view(np.float64), *(h[2][j] for h in self._held)])
-                merged[k] = (reduce.reduceat(np.take(values, order), starts) if len(starts) else values).view(np.int64)
-        self._keys, self._columns = keys, merged
-        self._held, self._held_rows = [], 0
+        for j in range(1, 1 + n):   # one contiguous row at a time, written back once it has been read whole
+            np.take(store[j, :rows], order, out=gathered, mode="clip")   # order is a permutation: in range
+            _run_sums(gathered, starts, out=store[j, :m], overwrite=True, ends=ends, work=at_ends)   # exact
+        for j in range(1 + n, 1 + n + 2 * e):
+            reduce = np.minimum if j < 1 + n + e else np.maximum
+            values = np.take(store[j, :rows].view(np.float64), order, out=gathered.view(np.float64), mode="clip")
+            store[j, :m] = reduce.reduceat(values, starts).view(np.int64)
+        self._merged = self._used = m
 
     @property
     def keys(self) -> np.ndarray:
+        """(m,) sorted unique keys (a view of the store, valid until the next add)."""
         self._merge()
-        return self._keys
+        return self._store[0, :self._merged]
 
     @property
     def sums(self) -> np.ndarray:
-        """(m, n_sum) int64 (a view of the column-major store)."""
+        """(m, n_sum) int64 (a view of the store, valid until the next add)."""
         self._merge()
-        return self._columns[:self._n_sum].T
+        return self._store[1:1 + self._n_sum, :self._merged].T
 
     @property
     def mins(self) -> np.ndarray:
         self._merge()
-        return self._columns[self._n_sum:self._n_sum + self._n_ext].view(np.float64).T
+        return self._store[1 + self._n_sum:1 + self._n_sum + self._n_ext, :self._merged].view(np.float64).T
 
     @property
     def maxs(self) -> np.ndarray:
         self._merge()
-        return self._columns[self._n_sum + self._n_ext:].view(np.float64).T
+        return self._store[1 + self._n_sum + self._n_ext:, :self._merged].view(np.float64).T
 
 
 class VoxelGrid:
@@ -295,13 +321,17 @@ class VoxelGrid:
         """Add (N, 3) ENU points (m) with their (N, 3) uint8 colours; refused whole if any is not finite."""
         p = _as_points(points_enu, finite_checked_later=True)
         c = _as_rgb(rgb, len(p))
-        reduced = [self._reduce(p[start:start + CHUNK_POINTS], c[start:start + CHUNK_POINTS])
-                   for start in range(0, len(p), CHUNK_POINTS)]   # all checked before any is added
-        for keys, sums in reduced:
-            self._acc.add(keys, sums, columns=True)
+        mark = self._acc.mark()
+        try:
+            for start in range(0, len(p), CHUNK_POINTS):
+                self._reduce(p[start:start + CHUNK_POINTS], c[start:start + CHUNK_POINTS])
+        except BaseException:
+            self._acc.truncate(mark)     # a bad point anywhere: none of this call's rows are kept
+            raise
+        self._acc.merge_if_due()
 
-    def _reduce(self, p: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(sorted unique voxel keys, (7, m) int64 sums) of one chunk.
+    def _reduce(self, p: np.ndarray, c: np.ndarray) -> None:
+        """One chunk's rows into the accumulator's store: its sorted unique voxel keys and (7, m) int64 sums.
 
         The arithmetic is float64 on whole numbers below 2**53 (micrometres, voxel indices < 2**20, residuals),
         which is exact: ``floor(q / voxel_q)`` of the correctly rounded quotient is the integer quotient,
@@ -310,7 +340,7 @@ class VoxelGrid:
         """
         n = len(p)
         if not n:
-            return np.zeros(0, np.int64), np.zeros((7, 0), np.int64)
+            return
         work = self._scratch
         idx, residual, lo, hi = self._voxel_indices(p, work)
         if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):    # NaN and inf reach the extremes
@@ -319,7 +349,8 @@ class VoxelGrid:
         lo, extent = lo.astype(np.int64), (hi - lo).astype(np.int64) + 1
         cells = int(extent[0]) * int(extent[1]) * int(extent[2])
         if cells > DENSE_CELLS_PER_POINT * n:
-            return self._reduce_by_sorting(idx, residual, c)
+            self._reduce_by_sorting(idx, residual, c)
+            return
         linear = _linear_cells(idx, lo, extent, work.get("linear", n, np.intp), work.get("block", BLOCK_POINTS, float))
         seen = work.get("seen", cells, np.bool_)
         seen.fill(False)
@@ -330,7 +361,7 @@ class VoxelGrid:
         compact[occupied] = work.arange(m)
         slot = np.take(compact, linear, out=work.get("slot", n, np.intp), mode="clip")   # linear < cells
         voxel = _cell_voxels(occupied, lo, extent, work.get("voxel", (3, m), np.int64))
-        sums = _empty((7, m), np.int64)   # kept until the merge
+        keys, sums = self._acc.reserve(m)
         weights = work.get("weights", n, np.float64)
         _count_and_residual_sums(slot, residual, m, self.voxel_q, sums[:4], weights)
         edge = work.get("edge", m, np.int64)
@@ -339,7 +370,7 @@ class VoxelGrid:
             edge *= sums[0]
             sums[1 + j] += edge
         _colour_sums(slot, c, m, int(sums[0].max()), sums[4:7], weights)
-        return _pack_rows(voxel), sums
+        _pack_rows(voxel, out=keys)
 
     def _voxel_indices(self, p: np.ndarray, work: _Scratch) -> tuple[np.ndarray, ...]:
         """(3, n) voxel indices and (3, n) micrometres above the voxel's edge (float64, whole numbers) of the
@@ -376,18 +407,18 @@ class VoxelGrid:
         np.multiply(idx, self.voxel_q, out=residual)
         np.subtract(q, residual, out=residual)                            # um above the voxel's edge
 
-    def _reduce_by_sorting(self, idx: np.ndarray, residual: np.ndarray, c: np.ndarray):
+    def _reduce_by_sorting(self, idx: np.ndarray, residual: np.ndarray, c: np.ndarray) -> None:
         """:meth:`_reduce` for a chunk whose bounding box is too sparse to count in."""
-        order, keys, starts = _sorted_groups(_pack(idx.T.astype(np.int64)))
+        order, unique, starts = _sorted_groups(_pack(idx.T.astype(np.int64)))
         n = idx.shape[1]
-        sums = np.empty((7, len(starts)), dtype=np.int64)
+        keys, sums = self._acc.reserve(len(starts))
+        keys[:] = unique
         sums[0] = np.diff(np.r_[starts, n])
         for j in range(3):
             q = np.multiply(idx[j], self.voxel_q).astype(np.int64)
             q += residual[j].astype(np.int64)                               # whole um from the origin
             sums[1 + j] = _run_sums(np.take(q, order), starts)
             sums[4 + j] = _run_sums(np.take(c[:, j].astype(np.int64), order), starts)
-        return keys, sums
 
     def __len__(self) -> int:
         return len(self._acc.keys)
@@ -534,12 +565,22 @@ class ElevationGrid:
         self._acc = _SparseSums(2, 1)  # count, sum of z in um; min z, max z
 
     def add(self, points_enu) -> None:
+        """Add (N, 3) ENU points (m): one row each, merged in batches; refused whole if any is bad."""
         p = _as_points(points_enu)
         if not len(p):
             return
-        ij = np.floor(p[:, :2] / self.cell_m).astype(np.int64)  # (column east, row north) indices
-        sums = np.column_stack([np.ones(len(p), np.int64), _fixed(p[:, 2])])
-        self._acc.add(_pack(ij), sums, p[:, 2:3])
+        mark = self._acc.mark()
+        keys, (count, up_um, low, high) = self._acc.reserve(len(p))   # count, sum of up in um; min, max up
+        try:
+            keys[:] = _pack(np.floor(p[:, :2] / self.cell_m).astype(np.int64))   # (column east, row north)
+            up_um[:] = _fixed(p[:, 2])
+        except BaseException:
+            self._acc.truncate(mark)
+            raise
+        count[:] = 1
+        low.view(np.float64)[:] = p[:, 2]
+        high[:] = low
+        self._acc.merge_if_due()
 
     def __len__(self) -> int:
         return len(self._acc.keys)

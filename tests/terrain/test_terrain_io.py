@@ -94,6 +94,40 @@ def test_elevation_grid_chunked_equals_all_at_once_and_bounds_grow(seed):
     assert abs(a["mean"][r, col] - p[inside, 2].mean()) < 1e-6
 
 
+def test_grids_merged_in_place_and_grown_equal_one_merge_at_the_end(monkeypatch):
+    """Stores of 16 rows that double as rows come, merged in place every 50 held rows, give the same voxels and
+    cells as one merge at the end; a refused add between them leaves both grids as they were."""
+    from mri3d.terrain import grid
+
+    p, c = cloud()
+    at_end_voxels, at_end_cells = VoxelGrid(0.5), ElevationGrid(2.0)
+    at_end_voxels.add(p, c)
+    at_end_cells.add(p)
+    monkeypatch.setattr(grid, "CHUNK_POINTS", 97)
+    monkeypatch.setattr(grid, "MERGE_MIN_ROWS", 50)
+    monkeypatch.setattr(grid, "RESERVE_ROWS", 16)
+    voxels, cells = VoxelGrid(0.5), ElevationGrid(2.0)
+    for idx in chunks(len(p), 5):
+        voxels.add(p[idx], c[idx])
+        cells.add(p[idx])
+        before = voxels.points(), cells.rasters()
+        far = np.vstack([p[idx[:3]], [[3e12, 0.0, 0.0]]])
+        with pytest.raises(InputError):
+            voxels.add(far, np.zeros((4, 3), np.uint8))
+        with pytest.raises(InputError):
+            cells.add(far)
+        after = voxels.points(), cells.rasters()
+        for x, y in zip(before[0], after[0]):
+            assert np.array_equal(x, y)
+        for k in ("min", "max", "mean", "count"):
+            assert np.array_equal(before[1][k], after[1][k], equal_nan=True), k
+    for x, y in zip(at_end_voxels.points(), voxels.points()):
+        assert x.dtype == y.dtype and np.array_equal(x, y)
+    a, b = at_end_cells.rasters(), cells.rasters()
+    for k in ("min", "max", "mean", "count"):
+        assert np.array_equal(a[k], b[k], equal_nan=True), k
+
+
 def test_grids_refuse_bad_input():
     with pytest.raises(InputError):
         VoxelGrid(0.0)
