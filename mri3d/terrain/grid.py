@@ -26,10 +26,10 @@ from pathlib import Path
 
 import numpy as np
 
-from mri3d.errors import InputError
+from mri3d.errors import InputError, StorageError
 
 QUANTUM_M = 1e-6  # fixed-point step of the position sums (metres)
-QUANTA_PER_M = 1_000_000  # its inverse, exact: q = rint(p * QUANTA_PER_M) is the correctly rounded um count
+QUANTA_PER_M = 1_000_000  # its inverse, an exact constant: q = rint(p * QUANTA_PER_M), one multiplication
 _BITS = 21  # per packed voxel index: |index| < 2**20
 _HALF = 1 << (_BITS - 1)
 _MASK = (1 << _BITS) - 1
@@ -96,14 +96,17 @@ def _unpack(key: np.ndarray, k: int) -> np.ndarray:
 MERGE_MIN_ROWS = 1 << 22
 """Rows of added data held back before they are merged into the sorted accumulator (amortised: a merge also
 waits until the held rows outnumber the merged ones, so a long drive is merged O(log n) times, not per chunk).
-4 M rows are at most 235 MB held (7 int64 sums a row); 10 M drive points at 10 cm then merge once, at the end."""
+4 M rows are 268 MB (a key and 7 int64 sums a row); 10 M drive points at 10 cm then merge once, at the end.
+The check comes after each whole ``add``: the rows of one ``add`` are all held until it returns."""
 
 RESERVE_ROWS = 2 * MERGE_MIN_ROWS
 """Rows of address space a store takes at its first row (8 M rows: 512 MB for a voxel grid's 8 int64 rows),
 of which only the pages written become memory."""
 
 CHUNK_POINTS = 1 << 20
-"""Points a :class:`VoxelGrid` reduces at a time (bounded memory whatever one ``add`` is given)."""
+"""Points a :class:`VoxelGrid` reduces at a time: its work memory is bounded whatever one ``add`` is given (the
+per-voxel rows of one ``add`` are held until it returns). At most 2**23, so that a sum over one chunk's points
+of residuals below ``voxel_q`` (<= 1e9) stays below 2**53, exact in float64."""
 
 BLOCK_POINTS = 1 << 15
 """Points a chunk's elementwise steps take at a time, so that their intermediate rows stay in the processor's
@@ -170,16 +173,21 @@ _HUGE_PAGE = 2 << 20
 
 
 def _empty(shape, dtype) -> np.ndarray:
-    """``np.empty(shape, dtype)``, but from 4 MB on in its own anonymous mapping marked for transparent huge
-    pages where the system has them (Linux). glibc serves arrays up to 32 MB from its heap, in 4 KB pages it
-    hands back and faults in again as arrays come and go; 2 MB pages fault 512 times less often."""
+    """``np.empty(shape, dtype)``, but from 4 MB on in its own anonymous mapping, starting on a 2 MB edge and
+    marked for transparent huge pages where the kernel has them (Linux). glibc serves arrays up to 32 MB from
+    its heap, in 4 KB pages it trims and faults in again as arrays come and go (numpy's own huge-page advice
+    then covers only the 2 MB-aligned middle of each); a mapping of its own keeps its pages while the array
+    lives, and 2 MB pages fault 512 times less often."""
     dtype = np.dtype(dtype)
     size = int(np.prod(shape))
     nbytes = size * dtype.itemsize
     if nbytes < (4 << 20) or not hasattr(mmap, "MADV_HUGEPAGE"):
         return np.empty(shape, dtype)
     region = mmap.mmap(-1, nbytes + _HUGE_PAGE, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS)
-    region.madvise(mmap.MADV_HUGEPAGE)
+    try:
+        region.madvise(mmap.MADV_HUGEPAGE)
+    except OSError:          # a kernel without transparent huge pages: plain pages, the same array
+        pass
     whole = np.frombuffer(region, dtype=np.uint8)
     skip = -whole.ctypes.data % _HUGE_PAGE            # start on a huge page's edge
     return whole[skip:skip + nbytes].view(dtype).reshape(shape)
@@ -209,7 +217,11 @@ class _SparseSums:
     sums, minima and maxima do not depend on the order, so neither does the result.
 
     The capacity is reserved ahead (:data:`RESERVE_ROWS`; a mapping's untouched pages cost nothing) and doubled
-    when it runs out, so rows are copied in once and merged in place: no array of the whole size is made anew.
+    when it runs out, so rows are written in once and merged in place: no per-chunk arrays, no concatenation, no
+    fresh merged array (the sort's order and the minima and maxima's reductions are still new arrays).
+
+    A merge cut short (an exception or an interrupt inside it) has overwritten part of the store: the
+    accumulator then refuses every further use instead of giving wrong sums.
     """
 
     def __init__(self, n_sum: int, n_ext: int = 0, scratch: _Scratch | None = None):
@@ -217,10 +229,17 @@ class _SparseSums:
         self._n_sum, self._n_ext = n_sum, n_ext
         self._store = np.zeros((1 + n_sum + 2 * n_ext, 0), dtype=np.int64)
         self._merged = self._used = 0
+        self._broken = False
+
+    def _check(self) -> None:
+        if self._broken:
+            raise StorageError("an interrupted merge left this grid's sums incomplete: build the grid again",
+                               "grid")
 
     def reserve(self, k: int) -> tuple[np.ndarray, np.ndarray]:
         """Views of ``k`` new rows at the end of the store for the caller to fill: (k,) int64 keys and
         (columns, k) int64 values (sums, then minima and maxima as float64 bits)."""
+        self._check()
         if self._used + k > self._store.shape[1]:
             self._grow(self._used + k)
         start, self._used = self._used, self._used + k
@@ -232,6 +251,8 @@ class _SparseSums:
 
     def truncate(self, mark: int) -> None:
         """Forget the rows reserved since :meth:`mark` gave ``mark`` (no merge may have run since)."""
+        if mark < self._merged:
+            raise RuntimeError("a merge ran after the mark: the rows since cannot be told apart")
         self._used = mark
 
     def merge_if_due(self) -> None:
@@ -246,10 +267,19 @@ class _SparseSums:
         self._store = store
 
     def _merge(self) -> None:
-        rows, work = self._used, self._scratch
-        if rows == self._merged:
+        self._check()
+        if self._used == self._merged:
             return
-        store = self._store
+        try:
+            self._merge_in_place()
+        except BaseException:
+            self._broken = True
+            raise
+
+    def _merge_in_place(self) -> None:
+        """Sort and reduce all rows, the result written over the store's first places; the work rows are the
+        chunks' two largest work buffers ("residual", "idx"), free between chunks."""
+        rows, work, store = self._used, self._scratch, self._store
         order, keys, starts = _sorted_groups(store[0, :rows], work.get("residual", rows, np.int64))
         m = len(starts)
         store[0, :m] = keys
@@ -279,11 +309,13 @@ class _SparseSums:
 
     @property
     def mins(self) -> np.ndarray:
+        """(m, n_ext) float64 minima (a view of the store, valid until the next add)."""
         self._merge()
         return self._store[1 + self._n_sum:1 + self._n_sum + self._n_ext, :self._merged].view(np.float64).T
 
     @property
     def maxs(self) -> np.ndarray:
+        """(m, n_ext) float64 maxima (a view of the store, valid until the next add)."""
         self._merge()
         return self._store[1 + self._n_sum + self._n_ext:, :self._merged].view(np.float64).T
 
@@ -314,17 +346,18 @@ class VoxelGrid:
         if not np.all(np.isfinite(self.origin_enu)):
             raise InputError("must be finite numbers", "origin_enu")
         # columns: count, sum of (e, n, z) - origin in um, sum of r, g, b
-        self._scratch = _Scratch()   # about 80 bytes a point of one chunk, kept while the grid lives
+        self._scratch = _Scratch()   # up to ~230 bytes a point of one chunk (16 box cells a point included)
+        # and 16 bytes a row of the largest merge, kept while the grid lives
         self._acc = _SparseSums(7, scratch=self._scratch)
 
     def add(self, points_enu: np.ndarray, rgb: np.ndarray) -> None:
         """Add (N, 3) ENU points (m) with their (N, 3) uint8 colours; refused whole if any is not finite."""
         p = _as_points(points_enu, finite_checked_later=True)
         c = _as_rgb(rgb, len(p))
-        mark = self._acc.mark()
+        mark, step = self._acc.mark(), min(CHUNK_POINTS, 1 << 23)
         try:
-            for start in range(0, len(p), CHUNK_POINTS):
-                self._reduce(p[start:start + CHUNK_POINTS], c[start:start + CHUNK_POINTS])
+            for start in range(0, len(p), step):
+                self._reduce(p[start:start + step], c[start:start + step])
         except BaseException:
             self._acc.truncate(mark)     # a bad point anywhere: none of this call's rows are kept
             raise
@@ -350,7 +383,16 @@ class VoxelGrid:
         cells = int(extent[0]) * int(extent[1]) * int(extent[2])
         if cells > DENSE_CELLS_PER_POINT * n:
             self._reduce_by_sorting(idx, residual, c)
-            return
+        else:
+            self._reduce_by_counting(idx, residual, c, lo, extent)
+
+    def _reduce_by_counting(self, idx: np.ndarray, residual: np.ndarray, c: np.ndarray, lo: np.ndarray,
+                            extent: np.ndarray) -> None:
+        """:meth:`_reduce` for a chunk whose bounding box (``extent`` voxels from ``lo``) is compact: each point's
+        cell in the box, the occupied cells (ascending: ascending keys too), a slot per occupied cell, then the
+        sums by bincount over the slots."""
+        work, n = self._scratch, idx.shape[1]
+        cells = int(extent[0]) * int(extent[1]) * int(extent[2])
         linear = _linear_cells(idx, lo, extent, work.get("linear", n, np.intp), work.get("block", BLOCK_POINTS, float))
         seen = work.get("seen", cells, np.bool_)
         seen.fill(False)
@@ -514,10 +556,13 @@ def _count_and_residual_sums(slot: np.ndarray, residual: np.ndarray, m: int, vox
     ``out`` (4, m) int64: count, east, north, up.
 
     float64 bincounts of whole numbers whose sums stay below 2**53 are exact. The up residuals carry the count:
-    one bincount of ``residual_up + 2**32`` splits into count and up sum while every up sum is below 2**32. The
-    split can only overstate a count (a carry adds to it), so a split count ``c`` with ``c * voxel_q < 2**32``
-    proves the split exact; otherwise count and up are summed apart. East and north share one bincount when
-    every sum is below 2**26 (the largest count times voxel_q: 671 points of a 10 cm voxel).
+    one bincount of ``residual_up + 2**32`` gives ``T = S + c * 2**32`` per slot (c points, up sum S), split
+    into ``T >> 32`` and ``T & (2**32 - 1)``. If every split count c' has ``c' * voxel_q < 2**32``, the split is
+    exact: (a) the float sum was exact, for an inexact one means ``T >= 2**53``, so ``c' >= 2**21``, so
+    ``voxel_q < 2**11`` and then ``T < c * 2**32 + c * 2**11 < 2**53`` (c <= n < 2**21), a contradiction; (b) an
+    exact T splits into ``c' = c + S // 2**32 >= c`` (a carry only adds), so ``S < c * voxel_q <= c' * voxel_q
+    < 2**32``: no carry. Otherwise count and up are summed apart. East and north share one bincount when every
+    sum is below 2**26 (the largest count times voxel_q: 671 points of a 10 cm voxel).
     """
     n = len(slot)
     if n < (1 << (53 - _COUNT_BITS)):
@@ -574,12 +619,12 @@ class ElevationGrid:
         try:
             keys[:] = _pack(np.floor(p[:, :2] / self.cell_m).astype(np.int64))   # (column east, row north)
             up_um[:] = _fixed(p[:, 2])
+            count[:] = 1
+            low.view(np.float64)[:] = p[:, 2]
+            high[:] = low
         except BaseException:
             self._acc.truncate(mark)
             raise
-        count[:] = 1
-        low.view(np.float64)[:] = p[:, 2]
-        high[:] = low
         self._acc.merge_if_due()
 
     def __len__(self) -> int:

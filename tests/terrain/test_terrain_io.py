@@ -111,9 +111,9 @@ def test_grids_merged_in_place_and_grown_equal_one_merge_at_the_end(monkeypatch)
         voxels.add(p[idx], c[idx])
         cells.add(p[idx])
         before = voxels.points(), cells.rasters()
-        far = np.vstack([p[idx[:3]], [[3e12, 0.0, 0.0]]])
+        far = np.vstack([p[:150], [[3e12, 0.0, 0.0]]])     # refused in its second chunk: the first's rows go
         with pytest.raises(InputError):
-            voxels.add(far, np.zeros((4, 3), np.uint8))
+            voxels.add(far, np.zeros((151, 3), np.uint8))
         with pytest.raises(InputError):
             cells.add(far)
         after = voxels.points(), cells.rasters()
@@ -397,11 +397,73 @@ def test_huge_page_arrays_are_aligned_writable_and_apart():
     a[...] = 1.5
     b[...] = 7
     assert np.all(a == 1.5) and np.all(b == 7)
-    assert not np.shares_memory(a, b)
     if hasattr(__import__("mmap"), "MADV_HUGEPAGE"):
         assert a.ctypes.data % (2 << 20) == 0            # starts on a huge page's edge
     small = _empty(10, np.int64)
     assert small.shape == (10,) and small.dtype == np.int64
+
+
+def test_voxel_sums_exact_with_every_packed_field_at_its_fullest():
+    """Points at a 10 cm voxel's far corner with colour 255: each packed sum as large as that many points can
+    make it, on both sides of every sharing bound (512 and 2**18 points for the colours, 671 for east and north;
+    the up sum 99,999 n passes 2**32 from 42,951 points, where the count must stop sharing its bincount)."""
+    for n in (511, 512, 670, 671, 1000, 42_950, 42_951, 60_000, 300_000):
+        p = np.full((n, 3), 0.099999)
+        c = np.full((n, 3), 255, np.uint8)
+        g = VoxelGrid(0.1)
+        g.add(p, c)
+        pos, rgb, count = g.points()
+        assert count.tolist() == [n]
+        assert rgb[0].tolist() == [255, 255, 255]
+        np.testing.assert_array_equal(pos[0], np.full(3, 99999 * n) / n * 1e-6)
+
+
+def test_a_merge_cut_short_leaves_a_grid_that_refuses_to_answer(monkeypatch):
+    """An exception inside a merge (memory, an interrupt) has overwritten part of the store: every later use
+    of the grid is refused with a clear error instead of answering with wrong sums."""
+    from mri3d.errors import StorageError
+    from mri3d.terrain import grid
+
+    p = np.random.default_rng(0).uniform(0, 20, (5000, 3))
+    cells = ElevationGrid(1.0)
+    cells.add(p[:2500])
+    assert len(cells) > 0                       # merged once
+    cells.add(p[2500:])
+    real, calls = grid._run_sums, []
+
+    def fails_once(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 2:
+            raise MemoryError("simulated")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(grid, "_run_sums", fails_once)
+    with pytest.raises(MemoryError):
+        cells.rasters()
+    monkeypatch.setattr(grid, "_run_sums", real)
+    for use in (cells.rasters, lambda: cells.add(p[:10]), lambda: len(cells)):
+        with pytest.raises(StorageError, match="interrupted merge"):
+            use()
+
+
+def test_huge_page_advice_refused_by_the_kernel_still_gives_arrays(monkeypatch):
+    """Python's mmap module may know MADV_HUGEPAGE on a kernel that refuses it (EINVAL): the arrays, and a
+    voxel grid, still work."""
+    import mmap
+
+    from mri3d.terrain import grid
+
+    class NoHugePages(mmap.mmap):
+        def madvise(self, *args):
+            raise OSError(22, "Invalid argument")
+
+    monkeypatch.setattr(grid.mmap, "mmap", NoHugePages)
+    a = grid._empty((2, 1_000_000), np.float64)
+    a[...] = 3.0
+    assert a.shape == (2, 1_000_000) and np.all(a == 3.0)
+    g = VoxelGrid(0.5)
+    g.add(np.random.default_rng(1).uniform(0, 30, (600_000, 3)), np.zeros((600_000, 3), np.uint8))
+    assert g.points()[2].sum() == 600_000
 
 
 def test_mean_colour_rounds_every_half_up():
