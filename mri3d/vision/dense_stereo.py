@@ -137,14 +137,15 @@ def dense_disparity(left_rect, right_rect, min_disparity: int = 0, num_dispariti
         right_matcher = cv2.ximgproc.createRightMatcher(matcher)
         dr16 = right_matcher.compute(padded(right, 0, pad), padded(left, 0, pad))  # right column u_r at u_r
     if lr_check_px is not None and np.isfinite(lr_check_px):
-        dr = -dr16.astype(np.float32) / 16.0  # positive: right (u_r, v) <-> left (u_r + d_R, v)
-        dr_ok = dr16 > (right_matcher.getMinDisparity() - 1) * 16
         u = np.arange(W, dtype=np.float32)[None, :]           # every pixel at once; only valid ones count
-        ur = np.rint(u - disp).astype(np.int64)
-        urc = np.clip(ur, 0, dr16.shape[1] - 1)
-        good = ((ur >= 0) & (ur < dr16.shape[1])                 # not left of the right image
-                & np.take_along_axis(dr_ok, urc, axis=1)
-                & (np.abs(disp - np.take_along_axis(dr, urc, axis=1)) <= lr_check_px))
+        ur = np.rint(u - disp).astype(np.intp)
+        good = (ur >= 0) & (ur < dr16.shape[1])                  # not left of the right image
+        np.maximum(ur, 0, out=ur)
+        np.minimum(ur, dr16.shape[1] - 1, out=ur)
+        back16 = np.take_along_axis(dr16, ur, axis=1)          # the right view's disparity where u lands (1/16 px)
+        good &= back16 > (right_matcher.getMinDisparity() - 1) * 16
+        # d_R = -back16 / 16 is positive: right (u_r, v) <-> left (u_r + d_R, v); |d_L - d_R| as float32
+        good &= np.abs(disp + back16.astype(np.float32) / 16.0) <= lr_check_px
         stats["dropped_lr_check"] = int((valid & ~good).sum())
         valid &= good
     if wls:
@@ -186,11 +187,11 @@ def points_from_disparity(disparity_px, K_rect, baseline_m: float, image_bgr_or_
     stride = int(stride)
     if stride < 1:
         raise InputError(f"stride must be >= 1, got {stride}", "stride")
-    vv, uu = np.mgrid[0:d.shape[0]:stride, 0:d.shape[1]:stride]
-    ds = d[vv, uu] + cx_offset_px
+    ds = d[::stride, ::stride] + cx_offset_px
     keep = np.isfinite(ds) & (ds > 0)
-    u = uu[keep].astype(np.float64)
-    v = vv[keep].astype(np.float64)
+    rows, cols = np.nonzero(keep)                         # row-major, as the grid's pixels come
+    u = (cols * stride).astype(np.float64)
+    v = (rows * stride).astype(np.float64)
     Z = K[0, 0] * baseline_m / ds[keep]
     X = (u - K[0, 2]) * Z / K[0, 0]
     Y = (v - K[1, 2]) * Z / K[1, 1]
@@ -202,6 +203,6 @@ def points_from_disparity(disparity_px, K_rect, baseline_m: float, image_bgr_or_
         img = _gray_or_bgr(image_bgr_or_gray, "image")
         if img.shape[:2] != d.shape:
             raise InputError(f"image {img.shape[:2]} and disparity {d.shape} differ in size", "image")
-        px = img[vv[keep], uu[keep]]
+        px = img[::stride, ::stride][keep]
         colours = np.repeat(px[:, None], 3, axis=1) if img.ndim == 2 else px[:, ::-1]
     return points, np.ascontiguousarray(colours, dtype=np.uint8), uv
