@@ -8,6 +8,7 @@ from pyproj import CRS, Transformer
 
 from mri3d.errors import InputError
 from mri3d.frames.geodesy import LocalFrame, crs_from_geodetic, geodetic_from_crs
+from mri3d.terrain import column_store
 from mri3d.terrain.grid import ElevationGrid, VoxelGrid, local_tmerc, write_geotiff
 from mri3d.terrain.writers import PointCloudWriter, false_colour_by_height, plot_views, read_ply
 
@@ -104,8 +105,8 @@ def test_grids_merged_in_place_and_grown_equal_one_merge_at_the_end(monkeypatch)
     at_end_voxels.add(p, c)
     at_end_cells.add(p)
     monkeypatch.setattr(grid, "CHUNK_POINTS", 97)
-    monkeypatch.setattr(grid, "MERGE_MIN_ROWS", 50)
-    monkeypatch.setattr(grid, "RESERVE_ROWS", 16)
+    monkeypatch.setattr(column_store, "MERGE_MIN_ROWS", 50)
+    monkeypatch.setattr(column_store, "RESERVE_ROWS", 16)
     voxels, cells = VoxelGrid(0.5), ElevationGrid(2.0)
     for idx in chunks(len(p), 5):
         voxels.add(p[idx], c[idx])
@@ -325,7 +326,7 @@ def test_voxel_grid_counting_and_sorting_paths_agree_bit_for_bit(monkeypatch):
                                 (0, 613, 50), (8, 1000, 1000)):
         monkeypatch.setattr(grid, "DENSE_CELLS_PER_POINT", dense)
         monkeypatch.setattr(grid, "CHUNK_POINTS", chunk)
-        monkeypatch.setattr(grid, "MERGE_MIN_ROWS", merge)
+        monkeypatch.setattr(column_store, "MERGE_MIN_ROWS", merge)
         g = VoxelGrid(0.25, origin_enu=(1.5, -2.0, 0.7))
         for part in np.array_split(np.arange(len(p)), 3):
             g.add(p[part], c[part])
@@ -369,7 +370,7 @@ def test_voxel_grid_in_huge_page_memory_equals_a_plain_reference(monkeypatch):
     from mri3d.terrain import grid
 
     monkeypatch.setattr(grid, "CHUNK_POINTS", 400_000)
-    monkeypatch.setattr(grid, "MERGE_MIN_ROWS", 300_000)
+    monkeypatch.setattr(column_store, "MERGE_MIN_ROWS", 300_000)
     rng = np.random.default_rng(12)
     p = rng.uniform((-30.0, -10.0, -2.0), (30.0, 10.0, 1.0), (1_000_000, 3))
     c = rng.integers(0, 256, (len(p), 3), dtype=np.uint8)
@@ -390,7 +391,7 @@ def test_voxel_grid_in_huge_page_memory_equals_a_plain_reference(monkeypatch):
 
 
 def test_huge_page_arrays_are_aligned_writable_and_apart():
-    from mri3d.terrain.grid import _empty
+    from mri3d.terrain.column_store import huge_page_empty as _empty
 
     a, b = _empty((3, 700_000), np.float64), _empty(5_000_000, np.int32)
     assert a.shape == (3, 700_000) and a.dtype == np.float64 and a.flags.c_contiguous and a.flags.writeable
@@ -422,14 +423,13 @@ def test_a_merge_cut_short_leaves_a_grid_that_refuses_to_answer(monkeypatch):
     """An exception inside a merge (memory, an interrupt) has overwritten part of the store: every later use
     of the grid is refused with a clear error instead of answering with wrong sums."""
     from mri3d.errors import StorageError
-    from mri3d.terrain import grid
 
     p = np.random.default_rng(0).uniform(0, 20, (5000, 3))
     cells = ElevationGrid(1.0)
     cells.add(p[:2500])
     assert len(cells) > 0                       # merged once
     cells.add(p[2500:])
-    real, calls = grid._run_sums, []
+    real, calls = column_store.run_sums, []
 
     def fails_once(*args, **kwargs):
         calls.append(1)
@@ -437,10 +437,10 @@ def test_a_merge_cut_short_leaves_a_grid_that_refuses_to_answer(monkeypatch):
             raise MemoryError("simulated")
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(grid, "_run_sums", fails_once)
+    monkeypatch.setattr(column_store, "run_sums", fails_once)
     with pytest.raises(MemoryError):
         cells.rasters()
-    monkeypatch.setattr(grid, "_run_sums", real)
+    monkeypatch.setattr(column_store, "run_sums", real)
     for use in (cells.rasters, lambda: cells.add(p[:10]), lambda: len(cells)):
         with pytest.raises(StorageError, match="interrupted merge"):
             use()
@@ -451,14 +451,12 @@ def test_huge_page_advice_refused_by_the_kernel_still_gives_arrays(monkeypatch):
     voxel grid, still work."""
     import mmap
 
-    from mri3d.terrain import grid
-
     class NoHugePages(mmap.mmap):
         def madvise(self, *args):
             raise OSError(22, "Invalid argument")
 
-    monkeypatch.setattr(grid.mmap, "mmap", NoHugePages)
-    a = grid._empty((2, 1_000_000), np.float64)
+    monkeypatch.setattr(column_store.mmap, "mmap", NoHugePages)
+    a = column_store.huge_page_empty((2, 1_000_000), np.float64)
     a[...] = 3.0
     assert a.shape == (2, 1_000_000) and np.all(a == 3.0)
     g = VoxelGrid(0.5)
@@ -509,7 +507,7 @@ def test_voxel_grid_refuses_a_bad_point_in_a_late_chunk_and_keeps_what_it_had(mo
 def test_run_sums_equal_reduceat_even_when_the_running_sum_wraps():
     """The voxel sums are differences of an int64 running sum: equal to np.add.reduceat for runs of any length,
     also where the running sum passes 2**63 (each run's own sum fits), since int64 arithmetic wraps."""
-    from mri3d.terrain.grid import _run_sums
+    from mri3d.terrain.column_store import run_sums as _run_sums
 
     rng = np.random.default_rng(3)
     lengths = rng.integers(1, 5, 20_000)
