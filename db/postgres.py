@@ -180,8 +180,7 @@ class _PairRows:
         listener, self._listener = self._listener, None
         self._forget()
         if listener is not None:
-            with contextlib.suppress(Exception):
-                listener.close()
+            _close_quietly(listener)
 
     def _take_notifications(self) -> bool:
         """Read what the listener has received (twice: a closed connection shows on the read after the server's
@@ -217,8 +216,7 @@ class _PairRows:
                     self._listener, listener = listener, None
                     self._forget()
             if listener is not None:
-                with contextlib.suppress(Exception):
-                    listener.close()
+                _close_quietly(listener)
 
     def _listening_connection(self, probe) -> psycopg.Connection | None:
         """A connection that LISTENs and has received a probe sent through the store's connection, or None."""
@@ -235,9 +233,14 @@ class _PairRows:
         except (psycopg.Error, DatabaseError):
             pass
         if listener is not None:
-            with contextlib.suppress(Exception):
-                listener.close()
+            _close_quietly(listener)
         return None
+
+
+def _close_quietly(conn) -> None:
+    """Close a connection that may already be broken (a listener being given up)."""
+    with contextlib.suppress(Exception):
+        conn.close()
 
 
 _pools: dict[tuple[str, int], _Pool] = {}

@@ -80,7 +80,7 @@ class WorkMemory:
         return held[:m]
 
 
-_HUGE_PAGE = 2 << 20
+_HUGE_PAGE = 2 << 20  # bytes
 
 
 def huge_page_empty(shape, dtype) -> np.ndarray:
@@ -135,8 +135,8 @@ class ColumnStore:
     accumulator then refuses every further use instead of giving wrong sums.
     """
 
-    def __init__(self, n_sum: int, n_ext: int = 0, scratch: WorkMemory | None = None):
-        self._scratch = WorkMemory() if scratch is None else scratch   # work rows of a merge
+    def __init__(self, n_sum: int, n_ext: int = 0, work: WorkMemory | None = None):
+        self._work = WorkMemory() if work is None else work   # work rows of a merge
         self._n_sum, self._n_ext = n_sum, n_ext
         self._store = np.zeros((1 + n_sum + 2 * n_ext, 0), dtype=np.int64)
         self._merged = self._used = 0
@@ -190,7 +190,7 @@ class ColumnStore:
     def _merge_in_place(self) -> None:
         """Sort and reduce all rows, the result written over the store's first places; the work rows are the
         chunks' two largest work buffers ("residual", "idx"), free between chunks."""
-        rows, work, store = self._used, self._scratch, self._store
+        rows, work, store = self._used, self._work, self._store
         order, keys, starts = sorted_groups(store[0, :rows], work.get("residual", rows, np.int64))
         m = len(starts)
         store[0, :m] = keys

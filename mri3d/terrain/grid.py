@@ -133,9 +133,9 @@ class VoxelGrid:
         if not np.all(np.isfinite(self.origin_enu)):
             raise InputError("must be finite numbers", "origin_enu")
         # columns: count, sum of (e, n, z) - origin in um, sum of r, g, b
-        self._scratch = WorkMemory()   # up to ~230 bytes a point of one chunk (16 box cells a point included)
+        self._work = WorkMemory()   # up to ~230 bytes a point of one chunk (16 box cells a point included)
         # and 16 bytes a row of the largest merge, kept while the grid lives
-        self._acc = ColumnStore(7, scratch=self._scratch)
+        self._acc = ColumnStore(7, work=self._work)
 
     def add(self, points_enu: np.ndarray, rgb: np.ndarray) -> None:
         """Add (N, 3) ENU points (m) with their (N, 3) uint8 colours; refused whole if any is not finite."""
@@ -161,7 +161,7 @@ class VoxelGrid:
         n = len(p)
         if not n:
             return
-        work = self._scratch
+        work = self._work
         idx, residual, lo, hi = self._voxel_indices(p, work)
         if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):    # NaN and inf reach the extremes
             raise InputError("must be finite numbers", "points_enu")
@@ -178,7 +178,7 @@ class VoxelGrid:
         """:meth:`_reduce` for a chunk whose bounding box (``extent`` voxels from ``lo``) is compact: each point's
         cell in the box, the occupied cells (ascending: ascending keys too), a slot per occupied cell, then the
         sums by bincount over the slots."""
-        work, n = self._scratch, idx.shape[1]
+        work, n = self._work, idx.shape[1]
         cells = int(extent[0]) * int(extent[1]) * int(extent[2])
         linear = _linear_cells(idx, lo, extent, work.get("linear", n, np.intp), work.get("block", BLOCK_POINTS, float))
         seen = work.get("seen", cells, np.bool_)
@@ -257,7 +257,7 @@ class VoxelGrid:
         rows = self._acc.sums.T                            # (7, M): one contiguous row per sum
         count = rows[0]
         pos, rgb = np.empty((len(count), 3)), np.empty((len(count), 3), dtype=np.uint8)
-        work = self._scratch.get("q_block", (3, BLOCK_POINTS), np.float64)
+        work = self._work.get("q_block", (3, BLOCK_POINTS), np.float64)
         for start in range(0, len(count), BLOCK_POINTS):  # a block at a time: the work rows stay in cache
             block = slice(start, start + BLOCK_POINTS)
             n = count[block]
